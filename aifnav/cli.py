@@ -1,0 +1,76 @@
+"""The ``aifnav`` command. Thin: finds the subcommand, lets its module add flags, calls ``run``.
+
+Each command module exposes ``add_args(parser)`` and ``run(args) -> int`` and keeps heavy imports
+(torch, mujoco) inside ``run``, so ``aifnav --help`` and ``aifnav plan`` start instantly. Only the
+chosen command's module is imported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import sys
+
+# command words → (module, one-line help)
+COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
+    ("demo",): ("aifnav.demo", "run one navigation episode with every service as a process"),
+    ("router",): ("aifnav.router", "run a zenoh router in Python (no zenohd needed)"),
+    ("sim", "snapshot"): ("aifnav.sim.commands", "render the camera view at a pattern or pose"),
+    ("sim", "map"): ("aifnav.sim.commands", "draw the top-down map with the nine patterns"),
+    ("collect",): ("aifnav.data.collect", "record roaming tele-operation in the simulated room"),
+    ("data", "import-bag"): ("aifnav.data.bag", "import a TurtleBot 4 rosbag2 (sqlite3/MCAP)"),
+    ("data", "show"): ("aifnav.data.show", "summarise a dataset, write contact sheet + coverage"),
+    ("serve", "bridge"): ("services.robot_bridge.service", "robot bridge (sim or ROS 2)"),
+    ("serve", "policy"): ("services.policy.service", "candidate proposals (diffusion/gsp/cem)"),
+    ("serve", "worldmodel"): ("services.worldmodel.service", "belief + EFE terms"),
+    ("serve", "selector"): ("services.selector.service", "EFE action selection loop"),
+    ("train", "worldmodel"): ("services.worldmodel.train", "train MTRSSM / RSSM variants"),
+    ("train", "feature"): ("services.worldmodel.train_feature", "train the feature encoder f"),
+    ("train", "policy"): ("services.policy.train", "train the diffusion policy or GSP"),
+    ("eval", "imagine"): ("aifnav.eval.imagine", "Table I: imagination SSIM/PSNR per model"),
+    ("eval", "policy"): ("aifnav.eval.policy", "Fig. 6: candidate trajectories and diversity"),
+    ("eval", "nav"): ("aifnav.eval.nav", "navigation trials over Zenoh, paper tables"),
+    ("goal", "set"): ("services.client.goal", "set the goal image"),
+    ("plan",): ("services.client.plan", "print the selector's current plan report"),
+    ("episode", "reset"): ("services.client.episode", "start a new episode"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: aifnav <command> [options]", "", "commands:"]
+    for words, (_, text) in COMMANDS.items():
+        lines.append(f"  {' '.join(words):<20} {text}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    match = None
+    for words in sorted(COMMANDS, key=len, reverse=True):
+        if tuple(argv[: len(words)]) == words:
+            match = words
+            break
+    if match is None:
+        print(_usage(), file=sys.stderr if argv and argv[0] not in ("-h", "--help") else sys.stdout)
+        return 0 if not argv or argv[0] in ("-h", "--help") else 2
+    module_name, text = COMMANDS[match]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog="aifnav " + " ".join(match), description=text)
+    parser.add_argument("--log-level", default=os.environ.get("AIFNAV_LOG", "INFO"))
+    module.add_args(parser, match[-1]) if _takes_word(module) else module.add_args(parser)
+    args = parser.parse_args(argv[len(match):])
+    args.command = match
+    logging.basicConfig(level=args.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return int(module.run(args) or 0)
+
+
+def _takes_word(module) -> bool:
+    """Modules serving several words (``sim snapshot``/``sim map``) take the word in add_args."""
+    return getattr(module, "MULTI_COMMAND", False)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

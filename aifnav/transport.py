@@ -1,0 +1,151 @@
+"""Zenoh configuration and session helpers shared by every ``aifnav serve ...`` command.
+
+The flags are those of the Zenoh examples: ``--mode --connect --listen --config``. A json5 file
+(TLS, mTLS, ACL, ...: see ``deploy/``) is loaded first and the flags override it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+
+import zenoh
+
+from aifnav import protocol
+
+log = logging.getLogger(__name__)
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--mode", choices=["peer", "client", "router"], default=None,
+                   help="zenoh session mode (default: peer)")
+    g.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
+    g.add_argument("--listen", "-l", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    g.add_argument("--config", "-c", default=None, metavar="FILE.json5",
+                   help="zenoh json5 configuration file, applied before the flags")
+    g.add_argument("--no-multicast-scouting", action="store_true",
+                   help="turn off multicast scouting (tests, isolated networks)")
+    g.add_argument("--no-shm", action="store_true",
+                   help="turn off shared memory (benchmarks: loopback then resembles a link)")
+
+
+def make_config(
+    mode: str | None = None,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    config_file: str | None = None,
+    multicast_scouting: bool = True,
+    shared_memory: bool | None = None,
+) -> zenoh.Config:
+    """Build a ``zenoh.Config``: json5 file first, then each explicit setting over it."""
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if mode:
+        conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if not multicast_scouting:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    if shared_memory is not None:
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(shared_memory))
+    return conf
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    return make_config(
+        mode=args.mode,
+        connect=args.connect,
+        listen=args.listen,
+        config_file=args.config,
+        multicast_scouting=not args.no_multicast_scouting,
+        shared_memory=False if args.no_shm else None,
+    )
+
+
+def local_config(
+    listen: str | None = None, connect: str | None = None, mode: str = "peer"
+) -> zenoh.Config:
+    """A loopback-only config with scouting off: what tests and the demo use."""
+    return make_config(
+        mode=mode,
+        listen=[listen] if listen else [],
+        connect=[connect] if connect else [],
+        multicast_scouting=False,
+    )
+
+
+@contextmanager
+def open_session(conf: zenoh.Config) -> Iterator[zenoh.Session]:
+    """A zenoh session that is always closed, so processes exit promptly."""
+    session = zenoh.open(conf)
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def declare_alive(session: zenoh.Session, robot: str, service: str, kind: str):
+    """The liveliness token that tells others this service is up (DESIGN §3)."""
+    return session.liveliness().declare_token(protocol.key_alive(robot, service, kind))
+
+
+def payload_bytes(obj) -> bytes:
+    """Sample/Query/Reply payload → bytes (empty when there is none)."""
+    payload = getattr(obj, "payload", None)
+    return b"" if payload is None else payload.to_bytes()
+
+
+def request(session: zenoh.Session, key: str, message, reply_cls, timeout: float):
+    """One query → the first reply decoded as ``reply_cls``.
+
+    Raises TimeoutError when nobody answers, RemoteError when the service answered with an error.
+    """
+    replies = session.get(key, payload=message.encode(), timeout=timeout)
+    for reply in replies:
+        if reply.ok is not None:
+            return protocol.decode(reply_cls, reply.ok.payload.to_bytes())
+        raise RemoteError(f"{key}: {reply.err.payload.to_bytes().decode('utf-8', 'replace')}")
+    raise TimeoutError(f"{key}: no reply within {timeout:.1f} s")
+
+
+class RemoteError(RuntimeError):
+    """A queryable answered ``reply_err``."""
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM; services poll it or wait on it instead of ``while True: sleep``."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+
+    def install(self) -> StopFlag:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self._event.set())
+        return self
+
+    def set(self) -> None:
+        self._event.set()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._event.wait(timeout)
+
+
+def run_router(conf: zenoh.Config, stop: StopFlag) -> None:
+    """A zenoh router in this Python process (no zenohd binary needed)."""
+    conf.insert_json5("mode", '"router"')
+    with open_session(conf) as session:
+        log.info("zenoh router %s up", session.info.zid())
+        stop.wait()
+    log.info("router stopped")
