@@ -216,7 +216,9 @@ class Observation(Message):
     stamp: float
     image: Image
     odom: Pose2D
-    action: tuple[float, float] = (0.0, 0.0)  # (v m/s, w rad/s) executed at this step
+    # (v m/s, w rad/s) executed during the step that ended with this frame: a_{t-1} for frame o_t,
+    # which is what the world model's transition d^l_t = f(z_{t-1}, s^h_t, a_{t-1}) consumes.
+    action: tuple[float, float] = (0.0, 0.0)
     collision: bool = False
     plan_id: str = ""
 
@@ -287,6 +289,10 @@ class EfeRequest(Message):
     N: int = Field(default=5, ge=1, le=64)
     goal: Image | None = None  # None: the goal the world model holds
     seed: int | None = None
+    # Wait (up to the query's timeout) until the belief has folded in this observation step, so a
+    # decision is never made on a belief that lags the robot (-1: answer at once).
+    min_belief_step: int = -1
+    episode: int | None = None  # when set, the belief must belong to this episode
 
     def model_post_init(self, __context: Any) -> None:
         self.candidates = _check_shape("candidates", self.candidates, (None, None, 2))
@@ -339,8 +345,15 @@ class BridgeResetRequest(Message):
     obstacles: str = "main"  # "main" | "unseen": which room variant to load
 
 
+class Ask(Message):
+    """An empty request (``selector/plan``, the selector's ``goal`` queryable)."""
+
+    kind: ClassVar[str] = "ask"
+
+
 class BridgeStateRequest(Message):
     kind: ClassVar[str] = "bridge_state_request"
+    since_step: int = -1  # sim: also return the ground-truth path from this step on (-1: none)
 
 
 class BridgeState(Message):
@@ -353,6 +366,8 @@ class BridgeState(Message):
     pose: Pose2D | None = None  # ground truth, sim only
     odom: Pose2D | None = None
     last_cmd: tuple[float, float] = (0.0, 0.0)
+    episode: int = 0
+    path: NDArray | None = None  # (k, 4) step, x, y, yaw ground truth since since_step (sim)
     stamp: float = 0.0
 
 

@@ -1,0 +1,332 @@
+"""ROS 2 messages as CDR bytes, with no ROS install and no network (DESIGN §4).
+
+``zenoh-bridge-ros2dds`` carries each ROS 2 sample over Zenoh as its raw CDR serialization
+(4-byte encapsulation header + payload); rosbag2 stores the same bytes. This module turns those
+bytes into plain Python / numpy values and back, through the ``rosbags`` typestore of a ROS 2
+distribution (Humble or Jazzy: the messages used here have the same layout in both).
+
+The TurtleBot 4's ``irobot_create_msgs`` are not in the stock typestores; :func:`typestore`
+registers ``HazardDetection`` and ``HazardDetectionVector`` from their ``.msg`` text.
+
+Stamps are float seconds here and ``builtin_interfaces/msg/Time`` on the wire. Decoding anything
+malformed raises :class:`aifnav.protocol.ProtocolError` naming the message type and what was wrong.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterable
+from functools import cache
+
+import cv2
+import numpy as np
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys.store import Typestore
+
+from aifnav.data.dataset import resize
+from aifnav.protocol import ProtocolError
+
+DISTROS: dict[str, Stores] = {"humble": Stores.ROS2_HUMBLE, "jazzy": Stores.ROS2_JAZZY}
+DEFAULT_DISTRO = "humble"
+
+TWIST = "geometry_msgs/msg/Twist"
+TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+ODOMETRY = "nav_msgs/msg/Odometry"
+HAZARD_DETECTION = "irobot_create_msgs/msg/HazardDetection"
+HAZARD_DETECTION_VECTOR = "irobot_create_msgs/msg/HazardDetectionVector"
+
+# HazardDetection.type values (irobot_create_msgs/msg/HazardDetection.msg)
+BACKUP_LIMIT = 0
+BUMP = 1
+CLIFF = 2
+STALL = 3
+WHEEL_DROP = 4
+OBJECT_PROXIMITY = 5
+
+HAZARD_DETECTION_MSG = """\
+uint8 BACKUP_LIMIT=0
+uint8 BUMP=1
+uint8 CLIFF=2
+uint8 STALL=3
+uint8 WHEEL_DROP=4
+uint8 OBJECT_PROXIMITY=5
+std_msgs/Header header
+uint8 type
+"""
+
+HAZARD_DETECTION_VECTOR_MSG = """\
+std_msgs/Header header
+HazardDetection[] detections
+"""
+
+# channel order of the 8-bit encodings decode_image accepts → (channels, cv2 conversion to RGB)
+_ENCODINGS: dict[str, tuple[int, int | None]] = {
+    "rgb8": (3, None),
+    "bgr8": (3, cv2.COLOR_BGR2RGB),
+    "rgba8": (4, cv2.COLOR_RGBA2RGB),
+    "bgra8": (4, cv2.COLOR_BGRA2RGB),
+    "mono8": (1, cv2.COLOR_GRAY2RGB),
+}
+
+
+@cache
+def typestore(distro: str = DEFAULT_DISTRO) -> Typestore:
+    """The ``distro`` ('humble' | 'jazzy') typestore with the irobot_create_msgs hazards added."""
+    if distro not in DISTROS:
+        raise ValueError(f"distro must be one of {sorted(DISTROS)}, got {distro!r}")
+    store = get_typestore(DISTROS[distro])
+    types = {}
+    types.update(get_types_from_msg(HAZARD_DETECTION_MSG, HAZARD_DETECTION))
+    types.update(get_types_from_msg(HAZARD_DETECTION_VECTOR_MSG, HAZARD_DETECTION_VECTOR))
+    store.register(types)
+    return store
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def to_time(stamp: float, distro: str = DEFAULT_DISTRO):
+    """Float seconds → ``builtin_interfaces/msg/Time`` (sec, nanosec with 0 ≤ nanosec < 1e9)."""
+    if not math.isfinite(stamp):
+        raise ValueError(f"stamp must be finite, got {stamp!r}")
+    sec = math.floor(stamp)
+    nanosec = int(round((stamp - sec) * 1e9))
+    if nanosec >= 1_000_000_000:  # rounding up to the next second
+        sec, nanosec = sec + 1, nanosec - 1_000_000_000
+    return typestore(distro).types["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=nanosec)
+
+
+def from_time(t) -> float:
+    """``builtin_interfaces/msg/Time`` → float seconds."""
+    return float(t.sec) + float(t.nanosec) * 1e-9
+
+
+def _header(stamp: float | None, frame_id: str, distro: str):
+    t = to_time(time.time() if stamp is None else stamp, distro)
+    return typestore(distro).types["std_msgs/msg/Header"](stamp=t, frame_id=frame_id)
+
+
+def _encode(msg, msgtype: str, distro: str) -> bytes:
+    return bytes(typestore(distro).serialize_cdr(msg, msgtype))
+
+
+def _decode(data: bytes | bytearray | memoryview, msgtype: str, distro: str):
+    """CDR → message object; any failure becomes a ProtocolError naming ``msgtype``."""
+    if data is None or len(data) == 0:
+        raise ProtocolError(f"{msgtype}: empty payload")
+    try:
+        return typestore(distro).deserialize_cdr(bytes(data), msgtype)
+    except Exception as exc:  # noqa: BLE001 - SerdeError, struct.error, IndexError … all one kind
+        raise ProtocolError(f"{msgtype}: malformed CDR ({len(data)} bytes starting "
+                            f"{bytes(data[:8])!r}): {exc}") from exc
+
+
+def header_stamp(data: bytes | bytearray | memoryview, msgtype: str,
+                 distro: str = DEFAULT_DISTRO) -> float:
+    """``header.stamp`` in seconds of any message type that has a header."""
+    msg = _decode(data, msgtype, distro)
+    if not hasattr(msg, "header"):
+        raise ProtocolError(f"{msgtype}: has no header")
+    return from_time(msg.header.stamp)
+
+
+def _check_rgb(rgb: np.ndarray, msgtype: str) -> np.ndarray:
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"{msgtype}: image must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    return np.ascontiguousarray(rgb)
+
+
+# --------------------------------------------------------------------------- cmd_vel
+
+
+def encode_twist(v: float, w: float, stamped: bool = False, frame_id: str = "base_link",
+                 stamp: float | None = None, distro: str = DEFAULT_DISTRO) -> bytes:
+    """(linear.x m/s, angular.z rad/s) → ``Twist`` CDR, or ``TwistStamped`` (stamp None: now)."""
+    types = typestore(distro).types
+    vec = types["geometry_msgs/msg/Vector3"]
+    twist = types[TWIST](linear=vec(x=float(v), y=0.0, z=0.0),
+                         angular=vec(x=0.0, y=0.0, z=float(w)))
+    if not stamped:
+        return _encode(twist, TWIST, distro)
+    msg = types[TWIST_STAMPED](header=_header(stamp, frame_id, distro), twist=twist)
+    return _encode(msg, TWIST_STAMPED, distro)
+
+
+def decode_twist(data: bytes, stamped: bool = False,
+                 distro: str = DEFAULT_DISTRO) -> tuple[float, float]:
+    """``Twist`` (or ``TwistStamped``) CDR → (linear.x, angular.z)."""
+    msg = _decode(data, TWIST_STAMPED if stamped else TWIST, distro)
+    twist = msg.twist if stamped else msg
+    return float(twist.linear.x), float(twist.angular.z)
+
+
+# --------------------------------------------------------------------------- camera
+
+
+def encode_image(rgb: np.ndarray, encoding: str = "rgb8", stamp: float | None = None,
+                 frame_id: str = "oakd_rgb_camera_optical_frame", row_padding: int = 0,
+                 distro: str = DEFAULT_DISTRO) -> bytes:
+    """(H, W, 3) uint8 RGB → ``sensor_msgs/msg/Image`` CDR as ``rgb8`` or ``bgr8``.
+
+    ``row_padding`` extra bytes per row (``step > width * 3``) imitate drivers that align rows.
+    """
+    rgb = _check_rgb(rgb, IMAGE)
+    if encoding == "rgb8":
+        pix = rgb
+    elif encoding == "bgr8":
+        pix = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    else:
+        raise ValueError(f"{IMAGE}: encoding must be 'rgb8' or 'bgr8', got {encoding!r}")
+    h, w, _ = pix.shape
+    rows = pix.reshape(h, w * 3)
+    if row_padding:
+        rows = np.concatenate([rows, np.zeros((h, int(row_padding)), np.uint8)], axis=1)
+    types = typestore(distro).types
+    msg = types[IMAGE](header=_header(stamp, frame_id, distro), height=h, width=w,
+                       encoding=encoding, is_bigendian=0, step=rows.shape[1],
+                       data=np.ascontiguousarray(rows).reshape(-1))
+    return _encode(msg, IMAGE, distro)
+
+
+def decode_image(data: bytes, distro: str = DEFAULT_DISTRO) -> np.ndarray:
+    """``sensor_msgs/msg/Image`` CDR → (H, W, 3) uint8 RGB (rgb8, bgr8, rgba8, bgra8, mono8;
+    rows may be padded: ``step ≥ width × channels``)."""
+    msg = _decode(data, IMAGE, distro)
+    enc = str(msg.encoding).lower()
+    if enc not in _ENCODINGS:
+        raise ProtocolError(f"{IMAGE}.encoding: unsupported {msg.encoding!r}, "
+                            f"expected one of {sorted(_ENCODINGS)}")
+    ch, conversion = _ENCODINGS[enc]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if h <= 0 or w <= 0:
+        raise ProtocolError(f"{IMAGE}: height and width must be positive, got {h}×{w}")
+    if step < w * ch:
+        raise ProtocolError(f"{IMAGE}.step: {step} is less than width × channels = {w * ch}")
+    if len(msg.data) < h * step:
+        raise ProtocolError(f"{IMAGE}.data: {len(msg.data)} bytes, height × step needs {h * step}")
+    pix = np.asarray(msg.data[: h * step], np.uint8).reshape(h, step)[:, : w * ch]
+    pix = np.ascontiguousarray(pix).reshape(h, w, ch)
+    if conversion is None:
+        return pix.copy()
+    return cv2.cvtColor(pix if ch > 1 else pix[:, :, 0], conversion)
+
+
+def encode_compressed_image(rgb: np.ndarray, fmt: str = "jpeg", stamp: float | None = None,
+                            frame_id: str = "oakd_rgb_camera_optical_frame", quality: int = 90,
+                            distro: str = DEFAULT_DISTRO) -> bytes:
+    """(H, W, 3) uint8 RGB → ``sensor_msgs/msg/CompressedImage`` CDR (``jpeg`` or ``png``)."""
+    bgr = cv2.cvtColor(_check_rgb(rgb, COMPRESSED_IMAGE), cv2.COLOR_RGB2BGR)
+    if fmt == "jpeg":
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    elif fmt == "png":
+        ok, buf = cv2.imencode(".png", bgr)
+    else:
+        raise ValueError(f"{COMPRESSED_IMAGE}: fmt must be 'jpeg' or 'png', got {fmt!r}")
+    if not ok:
+        raise ValueError(f"{COMPRESSED_IMAGE}: cv2 could not encode {rgb.shape} as {fmt}")
+    # image_transport writes "<encoding>; <fmt> compressed <encoding>"; decoders only need the codec
+    msg = typestore(distro).types[COMPRESSED_IMAGE](
+        header=_header(stamp, frame_id, distro), format=f"rgb8; {fmt} compressed bgr8",
+        data=buf.reshape(-1))
+    return _encode(msg, COMPRESSED_IMAGE, distro)
+
+
+def decode_compressed_image(data: bytes, distro: str = DEFAULT_DISTRO) -> np.ndarray:
+    """``sensor_msgs/msg/CompressedImage`` CDR (jpeg/png; codec sniffed from bytes) → RGB."""
+    msg = _decode(data, COMPRESSED_IMAGE, distro)
+    buf = np.asarray(msg.data, np.uint8)
+    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if len(buf) else None
+    if bgr is None:
+        raise ProtocolError(f"{COMPRESSED_IMAGE}.data: not a decodable image (format "
+                            f"{msg.format!r}, {len(buf)} bytes starting {bytes(buf[:8])!r})")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def fit_camera(rgb: np.ndarray, hw: tuple[int, int] = (240, 320), mode: str = "stretch"):
+    """Camera frame → (hw[0], hw[1], 3), the model's camera size (DESIGN §6: 240×320).
+
+    ``stretch`` resizes whole (keeps the full field of view, changes aspect; the OAK-D preview
+    is square); ``crop`` centre-crops to the target aspect first. The bridge and the bag importer
+    must use the same mode, or training and deployment images differ.
+    """
+    if mode == "crop":
+        h, w = rgb.shape[:2]
+        target = hw[1] / hw[0]
+        if w / h > target:
+            cw = int(round(h * target))
+            rgb = rgb[:, (w - cw) // 2: (w - cw) // 2 + cw]
+        else:
+            ch = int(round(w / target))
+            rgb = rgb[(h - ch) // 2: (h - ch) // 2 + ch]
+    elif mode != "stretch":
+        raise ValueError(f"fit mode must be 'stretch' or 'crop', got {mode!r}")
+    return resize(np.ascontiguousarray(rgb), hw)
+
+
+# --------------------------------------------------------------------------- odometry
+
+
+def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
+    """Heading (rotation about z) of a unit quaternion, in (−π, π]."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def encode_odometry(x: float, y: float, yaw: float, v: float = 0.0, w: float = 0.0,
+                    stamp: float | None = None, frame_id: str = "odom",
+                    child_frame_id: str = "base_link", distro: str = DEFAULT_DISTRO) -> bytes:
+    """Planar pose (x, y, yaw) and body velocity (v, w) → ``nav_msgs/msg/Odometry`` CDR."""
+    t = typestore(distro).types
+    vec, cov = t["geometry_msgs/msg/Vector3"], np.zeros(36, np.float64)
+    pose = t["geometry_msgs/msg/Pose"](
+        position=t["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=0.0),
+        orientation=t["geometry_msgs/msg/Quaternion"](
+            x=0.0, y=0.0, z=math.sin(yaw / 2.0), w=math.cos(yaw / 2.0)))
+    twist = t[TWIST](linear=vec(x=float(v), y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=float(w)))
+    msg = t[ODOMETRY](
+        header=_header(stamp, frame_id, distro), child_frame_id=child_frame_id,
+        pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
+        twist=t["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov.copy()))
+    return _encode(msg, ODOMETRY, distro)
+
+
+def decode_odometry(data: bytes, distro: str = DEFAULT_DISTRO) -> tuple[float, float, float, float]:
+    """``nav_msgs/msg/Odometry`` CDR → (x, y, yaw, stamp seconds)."""
+    msg = _decode(data, ODOMETRY, distro)
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+    if not math.isfinite(norm) or norm < 1e-6:
+        raise ProtocolError(f"{ODOMETRY}.pose.pose.orientation: not a rotation, got "
+                            f"({q.x}, {q.y}, {q.z}, {q.w})")
+    yaw = yaw_from_quaternion(q.x / norm, q.y / norm, q.z / norm, q.w / norm)
+    return float(p.x), float(p.y), yaw, from_time(msg.header.stamp)
+
+
+# --------------------------------------------------------------------------- hazards
+
+
+def encode_hazards(types: Iterable[int], stamp: float | None = None, frame_id: str = "base_link",
+                   distro: str = DEFAULT_DISTRO) -> bytes:
+    """Hazard types (``BUMP`` …) → ``irobot_create_msgs/msg/HazardDetectionVector`` CDR."""
+    t = typestore(distro).types
+    dets = []
+    for kind in types:
+        if not 0 <= int(kind) <= 255:
+            raise ValueError(f"{HAZARD_DETECTION}.type must fit uint8, got {kind!r}")
+        dets.append(t[HAZARD_DETECTION](header=_header(stamp, frame_id, distro), type=int(kind)))
+    msg = t[HAZARD_DETECTION_VECTOR](header=_header(stamp, frame_id, distro), detections=dets)
+    return _encode(msg, HAZARD_DETECTION_VECTOR, distro)
+
+
+def decode_hazards(data: bytes, distro: str = DEFAULT_DISTRO) -> list[int]:
+    """``HazardDetectionVector`` CDR → the detections' types, in message order."""
+    msg = _decode(data, HAZARD_DETECTION_VECTOR, distro)
+    return [int(d.type) for d in msg.detections]
+
+
+def count_bumps(types: Iterable[int]) -> int:
+    """How many of the hazard ``types`` are bumper contacts (the collisions of DESIGN §4)."""
+    return sum(1 for kind in types if int(kind) == BUMP)

@@ -1,0 +1,101 @@
+"""The user's side of the wire: what ``aifnav goal/plan/episode`` and ``aifnav eval nav`` do.
+
+One class so every user-facing command, and the evaluator that drives services "exactly as a user
+would", share one code path over Zenoh.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import zenoh
+
+from aifnav import protocol, transport
+
+
+class Client:
+    """A user's session on one robot's keys."""
+
+    def __init__(self, session: zenoh.Session, robot: str = protocol.DEFAULT_ROBOT) -> None:
+        self.session = session
+        self.robot = robot
+        self.pub_goal = session.declare_publisher(protocol.key_goal(robot))
+        self.pub_episode = session.declare_publisher(protocol.key_episode(robot))
+        self._alive: set[str] = set()
+        self._tok = session.liveliness().declare_subscriber(
+            protocol.key_alive_any(robot), self._on_alive, history=True)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._alive.add(key)
+        else:
+            self._alive.discard(key)
+
+    def alive(self) -> list[tuple[str, str]]:
+        """(service, kind) of every service holding a liveliness token on this robot."""
+        return sorted(protocol.parse_alive(k)[1:] for k in self._alive)
+
+    def wait_for(self, services: list[str], timeout: float = 30.0) -> None:
+        """Block until each named service has a liveliness token (TimeoutError names the rest)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            have = {s for s, _ in self.alive()}
+            missing = [s for s in services if s not in have]
+            if not missing:
+                return
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"services not alive after {timeout:.0f} s: {missing}")
+            time.sleep(0.1)
+
+    def set_goal(self, rgb: np.ndarray, name: str = "", confirm: float = 5.0) -> protocol.Goal:
+        """Publish goal image ``rgb`` (H, W, 3); confirm the selector holds it (if one runs)."""
+        goal = protocol.Goal(image=protocol.Image.from_array(rgb, "png"), name=name,
+                             stamp=time.time())
+        deadline = time.monotonic() + confirm
+        while True:
+            self.pub_goal.put(goal.encode())
+            if not any(s == "selector" for s, _ in self.alive()):
+                return goal
+            try:
+                held = transport.request(self.session, protocol.key_goal(self.robot),
+                                         protocol.Ask(), protocol.Goal, 1.0)
+                if held.stamp == goal.stamp:
+                    return goal
+            except (TimeoutError, transport.RemoteError):
+                pass
+            if time.monotonic() > deadline:
+                raise TimeoutError("the selector did not confirm the goal")
+            time.sleep(0.2)
+
+    def reset_episode(self, episode: int | None = None) -> int:
+        episode = int(time.time()) % (2**31) if episode is None else episode
+        self.pub_episode.put(protocol.Episode(episode=episode, stamp=time.time()).encode())
+        return episode
+
+    def plan_report(self, timeout: float = 3.0) -> protocol.PlanReport:
+        return transport.request(self.session, protocol.key_selector_plan(self.robot),
+                                 protocol.Ask(), protocol.PlanReport, timeout)
+
+    def bridge_state(self, since_step: int = -1, timeout: float = 3.0) -> protocol.BridgeState:
+        return transport.request(self.session, protocol.key_bridge_state(self.robot),
+                                 protocol.BridgeStateRequest(since_step=since_step),
+                                 protocol.BridgeState, timeout)
+
+    def bridge_reset(self, pose: tuple[float, float, float], episode: int,
+                     obstacles: str = "main", timeout: float = 10.0) -> protocol.Observation:
+        req = protocol.BridgeResetRequest(pose=protocol.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]),
+                                          episode=episode, obstacles=obstacles)
+        return transport.request(self.session, protocol.key_bridge_reset(self.robot), req,
+                                 protocol.Observation, timeout)
+
+    def close(self) -> None:
+        self._tok.undeclare()
+        self.pub_goal.undeclare()
+        self.pub_episode.undeclare()
+
+
+def open_client(args) -> tuple[zenoh.Session, Client]:
+    session = zenoh.open(transport.config_from_args(args))
+    return session, Client(session, args.robot)

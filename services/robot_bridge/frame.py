@@ -1,0 +1,16 @@
+"""What a backend hands the bridge once per model step."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Frame:
+    image: np.ndarray  # (240, 320, 3) uint8 RGB
+    odom: tuple[float, float, float]  # (x, y, yaw) odometry estimate
+    collision: bool  # a contact began since the previous frame
+    pose: tuple[float, float, float] | None = None  # ground truth, sim only
+    stamp: float = 0.0

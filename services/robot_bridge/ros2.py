@@ -1,0 +1,84 @@
+"""The ``ros2`` backend: a TurtleBot 4 behind ``zenoh-bridge-ros2dds`` (DESIGN §4).
+
+No ROS install: messages are CDR, encoded and decoded with rosbags (``aifnav.ros_msgs``). This
+module holds the robot-side state and the codecs; ``service.py`` wires its handlers to Zenoh keys.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from aifnav import presets, ros_msgs
+from aifnav.data.dataset import resize
+from services.robot_bridge.frame import Frame
+
+log = logging.getLogger(__name__)
+
+
+class Ros2Backend:
+    """Latest camera frame, odometry and bump onsets from the robot; Twist payloads to it."""
+
+    name = "ros2"
+
+    def __init__(self, compressed: bool = False, stamped: bool = False,
+                 camera_hw: tuple[int, int] = presets.CAMERA_HW, distro: str = "humble") -> None:
+        self.compressed = compressed
+        self.stamped = stamped
+        self.camera_hw = camera_hw
+        self.typestore = ros_msgs.make_typestore(distro)
+        self._lock = threading.Lock()
+        self._image = None
+        self._image_stamp = 0.0
+        self._odom: tuple[float, float, float] | None = None
+        self._bumps_since_frame = 0
+        self._bumping = False
+        self.collisions = 0
+        self.errors = 0
+
+    # ---- robot → bridge (handlers for subscribers; each raises ProtocolError on bad bytes)
+
+    def on_image(self, payload: bytes) -> None:
+        if self.compressed:
+            rgb = ros_msgs.decode_compressed_image(payload, typestore=self.typestore)
+        else:
+            rgb = ros_msgs.decode_image(payload, typestore=self.typestore)
+        rgb = resize(rgb, self.camera_hw)
+        with self._lock:
+            self._image, self._image_stamp = rgb, time.time()
+
+    def on_odom(self, payload: bytes) -> None:
+        x, y, yaw, _ = ros_msgs.decode_odometry(payload, typestore=self.typestore)
+        with self._lock:
+            self._odom = (x, y, yaw)
+
+    def on_hazard(self, payload: bytes) -> None:
+        """A bump counts once per onset: a vector with a BUMP after one without."""
+        bumping = ros_msgs.BUMP in ros_msgs.decode_hazards(payload, typestore=self.typestore)
+        with self._lock:
+            if bumping and not self._bumping:
+                self.collisions += 1
+                self._bumps_since_frame += 1
+            self._bumping = bumping
+
+    # ---- bridge → robot
+
+    def command(self, v: float, w: float) -> bytes:
+        return ros_msgs.encode_twist(v, w, stamped=self.stamped, typestore=self.typestore,
+                                     stamp=time.time())
+
+    def frame(self) -> Frame | None:
+        """The newest frame since the last call (None until camera and odometry have spoken)."""
+        with self._lock:
+            if self._image is None:
+                return None
+            collision = self._bumps_since_frame > 0
+            self._bumps_since_frame = 0
+            odom = self._odom if self._odom is not None else (0.0, 0.0, 0.0)
+            return Frame(self._image, odom, collision, None, self._image_stamp)
+
+    @property
+    def camera_age(self) -> float:
+        with self._lock:
+            return float("inf") if self._image is None else time.time() - self._image_stamp

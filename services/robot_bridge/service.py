@@ -1,0 +1,351 @@
+"""``aifnav serve bridge``: plans in, observations out, and a robot that stops by itself.
+
+Keys (DESIGN §3): subscribes ``plan`` and ``episode``; publishes ``obs`` once per model step;
+answers ``bridge/state`` and, in sim, ``bridge/reset``; holds ``alive/bridge/<backend>``; watches
+``alive/selector/*`` and drops the plan when the selector vanishes.
+
+Safety (DESIGN §4): the command sent is always "the plan step due now, else zero". Anything that
+goes wrong upstream (plan ends, malformed plan, selector gone, new episode) makes no step due, so
+the next control tick (≤ 1/control_hz s, default 50 ms) commands zero — well inside 0.5 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+
+import numpy as np
+import zenoh
+from pydantic import BaseModel, Field
+
+from aifnav import presets, protocol, transport
+from services.robot_bridge.frame import Frame
+from services.robot_bridge.player import PlanPlayer
+
+log = logging.getLogger("aifnav.bridge")
+
+
+class BridgeConfig(BaseModel):
+    robot: str = protocol.DEFAULT_ROBOT
+    backend: str = "sim"
+    lockstep: bool = True  # sim: time frozen while no plan runs (evaluation default)
+    dt: float = presets.DT
+    control_hz: float = Field(default=20.0, ge=10.0)  # cmd_vel rate while a plan runs (ros2)
+    zero_hold_s: float = 1.0  # keep sending zero this long after a plan ends, then go quiet
+    encoding: str = "jpeg"
+    jpeg_quality: int = 90
+    # ros2 backend
+    namespace: str = ""
+    image_topic: str = protocol.ROS_IMAGE
+    compressed: bool = False
+    stamped: bool = False
+    distro: str = "humble"
+    # sim backend
+    variant: str = "main"
+    seed: int = 0
+
+
+class Bridge:
+    """The bridge's Zenoh wiring around a backend (``SimBackend`` or ``Ros2Backend``)."""
+
+    def __init__(self, session: zenoh.Session, backend, cfg: BridgeConfig) -> None:
+        self.session = session
+        self.backend = backend
+        self.cfg = cfg
+        self.player = PlanPlayer()
+        self.stop = threading.Event()
+        self.episode = 0
+        self.step = 0
+        self.last_cmd = (0.0, 0.0)
+        self.last_frame: Frame | None = None
+        self.path: list[tuple[int, float, float, float]] = []  # sim ground truth this episode
+        self._sim_lock = threading.Lock()  # one writer of the simulated room at a time
+        self._plan_event = threading.Event()
+        self._decls: list = []
+        self._threads: list[threading.Thread] = []
+        r = cfg.robot
+        self.pub_obs = session.declare_publisher(protocol.key_obs(r))
+        self._decls += [
+            self.pub_obs,
+            session.declare_subscriber(protocol.key_plan(r), self._on_plan),
+            session.declare_subscriber(protocol.key_episode(r), self._on_episode),
+            session.declare_queryable(protocol.key_bridge_state(r), self._on_state),
+            session.liveliness().declare_subscriber(
+                protocol.key_alive(r, "selector", "*"), self._on_selector_liveliness),
+        ]
+        if backend.name == "sim":
+            self._decls.append(
+                session.declare_queryable(protocol.key_bridge_reset(r), self._on_reset))
+        else:
+            ns = cfg.namespace
+            self.pub_cmd = session.declare_publisher(protocol.ros_key(protocol.ROS_CMD_VEL, ns))
+            self._decls += [
+                self.pub_cmd,
+                session.declare_subscriber(protocol.ros_key(cfg.image_topic, ns),
+                                           self._ros_handler(backend.on_image, "image")),
+                session.declare_subscriber(protocol.ros_key(protocol.ROS_ODOM, ns),
+                                           self._ros_handler(backend.on_odom, "odom")),
+                session.declare_subscriber(protocol.ros_key(protocol.ROS_HAZARD, ns),
+                                           self._ros_handler(backend.on_hazard, "hazard")),
+            ]
+        self._decls.append(transport.declare_alive(session, r, "bridge", backend.name))
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> Bridge:
+        if self.backend.name == "sim":
+            loop = self._lockstep_loop if self.cfg.lockstep else self._realtime_loop
+            self._threads.append(threading.Thread(target=loop, name="sim", daemon=True))
+            with self._sim_lock:
+                self._publish(self.backend.frame(collision=False), (0.0, 0.0))
+        else:
+            self._threads.append(threading.Thread(target=self._control_loop, daemon=True))
+            self._threads.append(threading.Thread(target=self._obs_loop, daemon=True))
+        for t in self._threads:
+            t.start()
+        log.info("bridge up: robot=%s backend=%s lockstep=%s", self.cfg.robot,
+                 self.backend.name, self.cfg.lockstep)
+        return self
+
+    def close(self) -> None:
+        self.stop.set()
+        self.player.abort()
+        self._plan_event.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        if self.backend.name != "sim":
+            self.pub_cmd.put(self.backend.command(0.0, 0.0))
+        for d in reversed(self._decls):
+            d.undeclare()
+        self._decls.clear()
+
+    # ------------------------------------------------------------------ inputs
+
+    def _on_plan(self, sample: zenoh.Sample) -> None:
+        try:
+            plan = protocol.decode(protocol.Plan, transport.payload_bytes(sample))
+        except protocol.ProtocolError as exc:
+            dropped = self.player.abort()
+            log.error("dropped malformed plan (robot stopped%s): %s",
+                      f", aborted {dropped}" if dropped else "", exc)
+            return
+        if plan.episode != self.episode:
+            log.warning("dropped plan %s of episode %d (current %d)", plan.plan_id,
+                        plan.episode, self.episode)
+            return
+        start = time.monotonic()
+        self.player.load(plan.plan_id, plan.actions, plan.dt, start)
+        self._plan_event.set()
+        log.debug("plan %s: %d steps", plan.plan_id, len(plan.actions))
+
+    def _on_episode(self, sample: zenoh.Sample) -> None:
+        try:
+            ep = protocol.decode(protocol.Episode, transport.payload_bytes(sample))
+        except protocol.ProtocolError as exc:
+            self.player.abort()
+            log.error("dropped malformed episode message (robot stopped): %s", exc)
+            return
+        self.player.abort()
+        with self._sim_lock:
+            self.episode, self.step = ep.episode, 0
+        log.info("episode %d", ep.episode)
+
+    def _on_selector_liveliness(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            dropped = self.player.abort()
+            log.warning("selector %s gone: robot stopped%s", sample.key_expr,
+                        f" (aborted plan {dropped})" if dropped else "")
+
+    def _on_state(self, query: zenoh.Query) -> None:
+        payload = transport.payload_bytes(query)
+        req = protocol.BridgeStateRequest()
+        if payload:
+            try:
+                req = protocol.decode(protocol.BridgeStateRequest, payload)
+            except protocol.ProtocolError as exc:
+                query.reply_err(str(exc).encode())
+                return
+        path = None
+        if req.since_step >= 0:
+            with self._sim_lock:
+                rows = [r for r in self.path if r[0] >= req.since_step]
+            path = np.asarray(rows, np.float32).reshape(-1, 4)
+        pose = self.last_frame.pose if self.last_frame else None
+        odom = self.last_frame.odom if self.last_frame else None
+        state = protocol.BridgeState(
+            backend=self.backend.name, step=self.step, collisions=self.backend.collisions,
+            plan_active=self.player.active, plan_id=self.player.plan_id,
+            pose=protocol.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]) if pose else None,
+            odom=protocol.Pose2D(x=odom[0], y=odom[1], yaw=odom[2]) if odom else None,
+            last_cmd=self.last_cmd, episode=self.episode, path=path, stamp=time.time())
+        query.reply(query.key_expr, state.encode())
+
+    def _on_reset(self, query: zenoh.Query) -> None:
+        try:
+            req = protocol.decode(protocol.BridgeResetRequest, transport.payload_bytes(query))
+        except protocol.ProtocolError as exc:
+            query.reply_err(str(exc).encode())
+            return
+        self.player.abort()
+        with self._sim_lock:
+            try:
+                frame = self.backend.reset((req.pose.x, req.pose.y, req.pose.yaw), req.obstacles)
+            except (ValueError, KeyError) as exc:
+                query.reply_err(f"BridgeResetRequest.pose: {exc}".encode())
+                return
+            self.episode, self.step = req.episode, 0
+            obs = self._publish(frame, (0.0, 0.0))
+        query.reply(query.key_expr, obs.encode())
+
+    def _ros_handler(self, handler, what: str):
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                handler(transport.payload_bytes(sample))
+            except protocol.ProtocolError as exc:
+                self.backend.errors += 1
+                log.error("dropped malformed %s from the robot: %s", what, exc)
+        return on_sample
+
+    # ------------------------------------------------------------------ outputs
+
+    def _publish(self, frame: Frame, action: tuple[float, float]) -> protocol.Observation:
+        """Publish one observation; ``action`` is what was executed during the step ending here."""
+        self.last_frame = frame
+        if frame.pose is not None:
+            if self.step == 0:
+                self.path.clear()
+            self.path.append((self.step, *frame.pose))
+        obs = protocol.Observation(
+            robot=self.cfg.robot, episode=self.episode, step=self.step, stamp=frame.stamp,
+            image=protocol.Image.from_array(frame.image, self.cfg.encoding, self.cfg.jpeg_quality),
+            odom=protocol.Pose2D(x=frame.odom[0], y=frame.odom[1], yaw=frame.odom[2]),
+            action=action, collision=frame.collision, plan_id=self.player.plan_id)
+        self.pub_obs.put(obs.encode())
+        return obs
+
+    def _advance(self, cmd: tuple[float, float], dt: float) -> None:
+        with self._sim_lock:
+            self.last_cmd = cmd
+            frame = self.backend.step(cmd[0], cmd[1], dt)
+            self.step += 1
+            self._publish(frame, cmd)
+
+    # ------------------------------------------------------------------ loops
+
+    def _lockstep_loop(self) -> None:
+        """Sim time moves only while a plan runs, one model step per plan step, as fast as the
+        machine allows; results then do not depend on how fast planning is."""
+        while not self.stop.is_set():
+            self._plan_event.wait(0.1)
+            self._plan_event.clear()
+            k, current = 0, self.player.plan_id
+            while not self.stop.is_set():
+                pid = self.player.plan_id
+                if pid != current:  # replaced or aborted mid-plan
+                    if not pid:
+                        break
+                    k, current = 0, pid
+                due = self.player.step_at(k)
+                if due is None:
+                    self.player.abort()
+                    break
+                self._advance(due[1], self.cfg.dt)
+                k += 1
+            self.last_cmd = (0.0, 0.0)
+
+    def _realtime_loop(self) -> None:
+        """Sim clock = wall clock: one model step every dt, zero when no plan step is due."""
+        next_t = time.monotonic()
+        while not self.stop.is_set():
+            due = self.player.due(time.monotonic())
+            self._advance(due[2] if due else (0.0, 0.0), self.cfg.dt)
+            next_t += self.cfg.dt
+            self.stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def _control_loop(self) -> None:
+        """cmd_vel at control_hz: the plan step due now, else zero (the watchdog)."""
+        period = 1.0 / self.cfg.control_hz
+        quiet_since = time.monotonic()
+        while not self.stop.is_set():
+            now = time.monotonic()
+            due = self.player.due(now)
+            cmd = due[2] if due else (0.0, 0.0)
+            if due:
+                quiet_since = now
+            # After a plan ends keep sending zero for a while, then fall silent so a joystick or
+            # the robot's own dock/undock actions can drive it.
+            if due or now - quiet_since < self.cfg.zero_hold_s:
+                self.pub_cmd.put(self.backend.command(*cmd))
+            self.last_cmd = cmd
+            self.stop.wait(max(0.0, period - (time.monotonic() - now)))
+
+    def _obs_loop(self) -> None:
+        """One observation per model step, carrying the command that was executed during it."""
+        next_t = time.monotonic()
+        executed = (0.0, 0.0)
+        while not self.stop.is_set():
+            frame = self.backend.frame()
+            if frame is not None:
+                self._publish(frame, executed)
+                self.step += 1
+            due = self.player.due(time.monotonic())
+            executed = due[2] if due else (0.0, 0.0)
+            next_t += self.cfg.dt
+            self.stop.wait(max(0.0, next_t - time.monotonic()))
+
+
+def make_backend(cfg: BridgeConfig, start=None):
+    if cfg.backend == "sim":
+        from services.robot_bridge.sim import SimBackend
+
+        return SimBackend(variant=cfg.variant, seed=cfg.seed, start=start)
+    if cfg.backend == "ros2":
+        from services.robot_bridge.ros2 import Ros2Backend
+
+        return Ros2Backend(compressed=cfg.compressed, stamped=cfg.stamped, distro=cfg.distro)
+    raise ValueError(f"backend must be 'sim' or 'ros2', got {cfg.backend!r}")
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--backend", choices=["sim", "ros2"], default="sim")
+    parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
+    clock = parser.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
+                       help="sim: freeze time while no plan runs (default)")
+    clock.add_argument("--realtime", dest="lockstep", action="store_false",
+                       help="sim: run the clock like a real robot")
+    parser.add_argument("--variant", default="main", choices=["main", "unseen"])
+    parser.add_argument("--start-pattern", type=int, default=None)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--namespace", default="", help="ros2: zenoh-bridge-ros2dds namespace")
+    parser.add_argument("--image-topic", default=protocol.ROS_IMAGE)
+    parser.add_argument("--compressed", action="store_true",
+                        help="ros2: the image topic is sensor_msgs/CompressedImage")
+    parser.add_argument("--stamped", action="store_true", help="ros2: cmd_vel is TwistStamped")
+    parser.add_argument("--distro", default="humble", choices=["humble", "jazzy"])
+    parser.add_argument("--control-hz", type=float, default=20.0)
+    transport.add_zenoh_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = BridgeConfig(robot=args.robot, backend=args.backend, lockstep=args.lockstep,
+                       variant=args.variant, seed=args.seed, namespace=args.namespace,
+                       image_topic=args.image_topic, compressed=args.compressed,
+                       stamped=args.stamped, distro=args.distro, control_hz=args.control_hz)
+    start = None
+    if args.start_pattern is not None:
+        from aifnav.sim.patterns import PATTERNS
+
+        p = PATTERNS[args.start_pattern]
+        start = (p.x, p.y, p.yaw)
+    backend = make_backend(cfg, start)
+    stop = transport.StopFlag().install()
+    with transport.open_session(transport.config_from_args(args)) as session:
+        bridge = Bridge(session, backend, cfg).start()
+        stop.wait()
+        bridge.close()
+    if hasattr(backend, "close"):
+        backend.close()
+    return 0

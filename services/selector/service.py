@@ -1,0 +1,302 @@
+"""``aifnav serve selector``: the active-inference loop (paper Section III-E, DESIGN §1).
+
+On each decision: ask the policy for candidates (``policy/propose``), ask the world model for their
+EFE terms (``worldmodel/efe``), combine them into G with the precision schedule (``efe.py``),
+publish the first T_a steps of argmin G as a plan, and increment n. Everything a person needs to
+see why is answered on ``selector/plan``.
+
+A decision is due when no plan is outstanding: the last plan's T_a steps have come back as
+observations (or, with ``--overlap K``, when K steps of it remain, so planning overlaps execution
+on a real robot). When a service it needs has no liveliness token, or times out, it publishes no
+plan, says why in the report, and tries again by itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import threading
+import time
+import uuid
+
+import numpy as np
+import zenoh
+from pydantic import BaseModel, Field
+
+from aifnav import presets, protocol, transport
+from services.selector import efe
+
+log = logging.getLogger("aifnav.selector")
+
+
+class SelectorConfig(BaseModel):
+    robot: str = protocol.DEFAULT_ROBOT
+    mode: str = "full"  # full | only-extrinsic | only-epistemic
+    num_candidates: int = presets.NUM_CANDIDATES
+    t_a: int = presets.T_A
+    M: int = 5
+    N: int = 5
+    dt: float = presets.DT
+    overlap: int = Field(default=0, ge=0)  # start planning when this many plan steps remain
+    propose_timeout: float = 20.0
+    efe_timeout: float = 60.0
+    stall_s: float = 5.0  # an outstanding plan with no new observation this long is lost
+    retry_s: float = 0.5
+    seed: int | None = None
+
+
+class Selector:
+    def __init__(self, session: zenoh.Session, cfg: SelectorConfig) -> None:
+        if cfg.mode not in efe.MODES:
+            raise ValueError(f"mode must be one of {efe.MODES}, got {cfg.mode!r}")
+        self.session = session
+        self.cfg = cfg
+        self.stop = threading.Event()
+        self.wake = threading.Event()
+        self.lock = threading.Lock()
+        self.obs: collections.deque[protocol.Observation] = collections.deque(maxlen=2)
+        self.last_obs_time = 0.0
+        self.goal: protocol.Goal | None = None
+        self.episode = 0
+        self.n = 0
+        self.outstanding: tuple[str, int] | None = None  # (plan_id, step at which it ends)
+        self.plan_sent_at = 0.0
+        self.alive: dict[str, set[str]] = {"policy": set(), "worldmodel": set()}
+        self.report = protocol.PlanReport(status="idle", reason="no observation yet",
+                                          mode=cfg.mode)
+        self.history: list[protocol.PlanReport] = []
+        r = cfg.robot
+        self.pub_plan = session.declare_publisher(protocol.key_plan(r))
+        self._decls = [
+            self.pub_plan,
+            session.declare_subscriber(protocol.key_obs(r), self._on_obs),
+            session.declare_subscriber(protocol.key_goal(r), self._on_goal),
+            session.declare_subscriber(protocol.key_episode(r), self._on_episode),
+            session.declare_queryable(protocol.key_selector_plan(r), self._on_report_query),
+            session.declare_queryable(protocol.key_goal(r), self._on_goal_query),
+            session.liveliness().declare_subscriber(protocol.key_alive_any(r), self._on_alive,
+                                                    history=True),
+            transport.declare_alive(session, r, "selector", cfg.mode),
+        ]
+        self.thread = threading.Thread(target=self._loop, name="selector", daemon=True)
+
+    def start(self) -> Selector:
+        self.thread.start()
+        log.info("selector up: robot=%s mode=%s", self.cfg.robot, self.cfg.mode)
+        return self
+
+    def close(self) -> None:
+        self.stop.set()
+        self.wake.set()
+        self.thread.join(timeout=5.0)
+        for d in reversed(self._decls):
+            d.undeclare()
+
+    # ------------------------------------------------------------------ inputs
+
+    def _on_obs(self, sample: zenoh.Sample) -> None:
+        try:
+            obs = protocol.decode(protocol.Observation, transport.payload_bytes(sample))
+        except protocol.ProtocolError as exc:
+            log.error("dropped malformed observation: %s", exc)
+            return
+        with self.lock:
+            if obs.episode != self.episode:
+                return
+            if self.obs and obs.step < self.obs[-1].step:
+                self.obs.clear()  # the bridge was reset within the episode
+            self.obs.append(obs)
+            self.last_obs_time = time.monotonic()
+        self.wake.set()
+
+    def _on_goal(self, sample: zenoh.Sample) -> None:
+        try:
+            goal = protocol.decode(protocol.Goal, transport.payload_bytes(sample))
+            goal.image.to_array("goal.image")
+        except protocol.ProtocolError as exc:
+            log.error("dropped malformed goal: %s", exc)
+            return
+        with self.lock:
+            self.goal = goal
+        log.info("goal set: %s", goal.name or "(unnamed)")
+        self.wake.set()
+
+    def _on_episode(self, sample: zenoh.Sample) -> None:
+        try:
+            ep = protocol.decode(protocol.Episode, transport.payload_bytes(sample))
+        except protocol.ProtocolError as exc:
+            log.error("dropped malformed episode message: %s", exc)
+            return
+        with self.lock:
+            self.episode, self.n = ep.episode, 0
+            self.obs.clear()
+            self.outstanding = None
+            self.history = []
+            self.report = protocol.PlanReport(status="idle", reason="new episode",
+                                              mode=self.cfg.mode, episode=ep.episode)
+        log.info("episode %d: n and plans cleared", ep.episode)
+        self.wake.set()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            _, service, kind = protocol.parse_alive(str(sample.key_expr))
+        except protocol.ProtocolError:
+            return
+        if service not in self.alive:
+            return
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive[service].add(kind)
+            else:
+                self.alive[service].discard(kind)
+        self.wake.set()
+
+    def _on_report_query(self, query: zenoh.Query) -> None:
+        with self.lock:
+            report = self.report
+        query.reply(query.key_expr, report.encode())
+
+    def _on_goal_query(self, query: zenoh.Query) -> None:
+        with self.lock:
+            goal = self.goal
+        if goal is None:
+            query.reply_err(b"no goal set")
+        else:
+            query.reply(query.key_expr, goal.encode())
+
+    # ------------------------------------------------------------------ loop
+
+    def _set_report(self, **fields) -> None:
+        with self.lock:
+            self.report = protocol.PlanReport(mode=self.cfg.mode, episode=self.episode, n=self.n,
+                                              stamp=time.time(), **fields)
+
+    def _due(self) -> bool:
+        with self.lock:
+            if not self.obs:
+                return False
+            if self.outstanding is None:
+                return True
+            _, end = self.outstanding
+            latest = self.obs[-1].step
+            if latest >= end - self.cfg.overlap:
+                return True
+            stalled = time.monotonic() - max(self.last_obs_time, self.plan_sent_at)
+            if stalled > self.cfg.stall_s:
+                log.warning("plan %s lost (no observation for %.1f s): planning again",
+                            self.outstanding[0], stalled)
+                return True
+            return False
+
+    def _missing(self) -> str:
+        with self.lock:
+            missing = [s for s, kinds in self.alive.items() if not kinds]
+            goal = self.goal
+        if missing:
+            return " and ".join(f"{s} service not alive" for s in missing)
+        if goal is None and self.cfg.mode != "only-epistemic":
+            return "no goal set (aifnav goal set ...)"
+        return ""
+
+    def _loop(self) -> None:
+        while not self.stop.is_set():
+            self.wake.wait(0.1)
+            self.wake.clear()
+            if self.stop.is_set() or not self._due():
+                continue
+            why = self._missing()
+            if why:
+                if self.report.reason != why:
+                    log.warning("no plan: %s", why)
+                self._set_report(status="waiting", reason=why)
+                self.stop.wait(self.cfg.retry_s)
+                self.wake.set()
+                continue
+            try:
+                self.decide()
+            except (TimeoutError, transport.RemoteError, protocol.ProtocolError) as exc:
+                log.warning("no plan: %s", exc)
+                self._set_report(status="error", reason=str(exc))
+                self.stop.wait(self.cfg.retry_s)
+                self.wake.set()
+
+    def decide(self) -> protocol.PlanReport:
+        """One decision: propose → EFE → G → argmin → plan (DESIGN §1)."""
+        with self.lock:
+            obs = list(self.obs)
+            episode, n = self.episode, self.n
+        prev, cur = (obs[0], obs[1]) if len(obs) == 2 else (obs[0], obs[0])
+        past = np.asarray([prev.action, cur.action], np.float32)  # (2, 2) a_{t-2}, a_{t-1}
+        if len(obs) == 1:
+            past[0] = 0.0
+        seed = None if self.cfg.seed is None else self.cfg.seed + 1000 * episode + n
+        t0 = time.perf_counter()
+        # 1. Propose: candidate sequences a_{t-1:t+T_F} from the policy.
+        proposal = transport.request(
+            self.session, protocol.key_propose(self.cfg.robot),
+            protocol.ProposeRequest(images=[prev.image, cur.image], past_actions=past, n=n,
+                                    num_candidates=self.cfg.num_candidates, seed=seed),
+            protocol.ProposeReply, self.cfg.propose_timeout)
+        t1 = time.perf_counter()
+        futures = proposal.candidates[:, 2:, :]  # (n, T_F, 2)
+        # 2. Imagine: EFE terms of each candidate from the current belief.
+        terms = transport.request(
+            self.session, protocol.key_efe(self.cfg.robot),
+            protocol.EfeRequest(candidates=futures, M=self.cfg.M, N=self.cfg.N, seed=seed,
+                                min_belief_step=cur.step, episode=episode),
+            protocol.EfeReply, self.cfg.efe_timeout)
+        t2 = time.perf_counter()
+        # 3. Select: G = -epistemic + precision(n) * extrinsic, argmin.
+        G = efe.combine(terms.epistemic, terms.extrinsic, n, self.cfg.mode)
+        chosen = efe.select(G)
+        actions = futures[chosen, : self.cfg.t_a]
+        plan = protocol.Plan(plan_id=uuid.uuid4().hex[:12], episode=episode, actions=actions,
+                             dt=self.cfg.dt, stamp=time.time())
+        with self.lock:
+            if self.episode != episode:  # an episode reset arrived mid-decision
+                raise protocol.ProtocolError("episode changed during the decision; discarded")
+            self.pub_plan.put(plan.encode())
+            self.outstanding = (plan.plan_id, cur.step + len(actions))
+            self.plan_sent_at = time.monotonic()
+            self.n = n + 1
+        t3 = time.perf_counter()
+        self._set_report(
+            status="ok", reason="", step=cur.step, precision=float(efe.precision(n)), plan=plan,
+            candidates=proposal.candidates, epistemic=terms.epistemic, extrinsic=terms.extrinsic,
+            G=np.asarray(G, np.float32), chosen=chosen, policy_kind=proposal.policy_kind,
+            world_model=terms.world_model,
+            timings_ms={"propose": (t1 - t0) * 1e3, "efe": (t2 - t1) * 1e3,
+                        "select": (t3 - t2) * 1e3, "total": (t3 - t0) * 1e3,
+                        "policy_infer": proposal.infer_ms, "efe_infer": terms.infer_ms})
+        with self.lock:
+            self.report = self.report.model_copy(update={"n": n})
+            self.history.append(self.report)
+        log.info("decision n=%d step=%d chose %d G=%s (%.0f ms)", n, cur.step, chosen,
+                 np.round(G, 3).tolist(), (t3 - t0) * 1e3)
+        return self.report
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
+    parser.add_argument("--mode", default="full", choices=list(efe.MODES))
+    parser.add_argument("--M", type=int, default=5, help="higher-level samples per step")
+    parser.add_argument("--N", type=int, default=5, help="lower-level samples per M")
+    parser.add_argument("--candidates", type=int, default=presets.NUM_CANDIDATES)
+    parser.add_argument("--overlap", type=int, default=0,
+                        help="plan the next sequence when this many plan steps remain")
+    parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--efe-timeout", type=float, default=60.0)
+    transport.add_zenoh_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = SelectorConfig(robot=args.robot, mode=args.mode, M=args.M, N=args.N,
+                         num_candidates=args.candidates, overlap=args.overlap, seed=args.seed,
+                         efe_timeout=args.efe_timeout)
+    stop = transport.StopFlag().install()
+    with transport.open_session(transport.config_from_args(args)) as session:
+        selector = Selector(session, cfg).start()
+        stop.wait()
+        selector.close()
+    return 0

@@ -1,0 +1,210 @@
+"""Typed configs of the world models, the feature encoder f and their trainers.
+
+Defaults are the paper's values (Sections III-D, IV-F; DESIGN §6) where it states them; where it is
+silent, DreamerV2/V3 practice for categorical RSSMs (KL balancing 0.8, free bits 1 nat, 1 % unimix,
+Adam with gradient clipping). Flat configs, so :func:`aifnav.presets.apply_preset` overlays them.
+
+Choices the paper leaves open (all presets):
+- encoder head: the (16, 32, 64) stride-(1, 2, 2) CNN ends in a 64×15×20 map; flattening it into the
+  128-d embedding would cost 2.5 M weights (10 MB), far more than the whole model's 164,608, so the
+  map is average-pooled to 5×5 first (a 64·25 → 128 linear).
+- decoder stem: the latent goes through a linear to a 64×3×4 seed and a 5×5 stride-5 transposed
+  conv to the 15×20 map the residual blocks work on (a direct linear to C×15×20 would again be
+  ~1 M weights); then 8 residual blocks, 2 pixel-shuffle ×2 stages, a 3×3 conv to RGB.
+- RSSM variants: GRU deterministic state(s) as in Dreamer; layer widths chosen so the parameter
+  ratios to MTRSSM roughly follow Table I (see ``RSSM_LAYERS``).
+
+``cpu`` overlay (each deviation, and why; measured on this 2-core machine, one thread):
+- encoder channels (16, 32, 64) → (8, 16, 32), decoder channels 16 → 8 and residual blocks 8 → 4:
+  the same model plans, and one decision is 8 candidates × M × N rollouts × 64 steps of
+  decode + encode + f inside the 6.4 s a plan lasts; at paper width that is ≈ 2.8 ms a pass
+  (DESIGN §6), at cpu width ≈ 0.6 ms (measured, see the report in ``train.py``), and training
+  (forward + backward ≈ 3× per image) must fit ~15–20 min on one core.
+- everything else (d^h 32 / τ^h 64, d^l 128 / τ^l 4, s^h 4×4, s^l 8×8, 128-d embedding, both KL
+  terms, the d^l prediction, windows 600/100/500, TBPTT 50) is the paper's.
+``tiny``: tests only — every part present, a few channels and units.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from aifnav import presets
+
+ModelKind = Literal["mtrssm", "rssm", "rssm2", "rssm3", "rssm-large"]
+
+# Deterministic widths of the RSSM variants (Table I): one GRU layer; two and three stacked GRU
+# layers of smaller width; one wide layer. Chosen so that parameter ratios to the MTRSSM core are
+# close to the paper's (246k / 229k / 298k / 887k vs 165k).
+RSSM_LAYERS: dict[str, tuple[int, ...]] = {
+    "rssm": (160,),
+    "rssm2": (96, 96),
+    "rssm3": (96, 96, 96),
+    "rssm-large": (384,),
+}
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class WorldModelConfig(_Strict):
+    """MTRSSM (Section III-D) and the RSSM ablations (Table I)."""
+
+    kind: ModelKind = "mtrssm"
+    image_hw: tuple[int, int] = presets.WORLD_MODEL_HW
+    action_dim: int = 2
+    # encoder e(o): CNN (16, 32, 64) k3 s(1, 2, 2) p1 → 128-d (Section IV-F)
+    enc_channels: tuple[int, ...] = (16, 32, 64)
+    enc_strides: tuple[int, ...] = (1, 2, 2)
+    enc_pool_hw: tuple[int, int] = (5, 5)
+    embed_dim: int = Field(default=128, ge=1)
+    # decoder p(o | z^h, z^l): 8 residual blocks + 2 pixel-shuffle layers (Section IV-F)
+    dec_channels: int = Field(default=16, ge=1)
+    dec_res_blocks: int = Field(default=8, ge=0)
+    dec_seed_channels: int = Field(default=64, ge=1)
+    # MTRSSM levels (Section IV-F)
+    d_h: int = Field(default=32, ge=1)
+    tau_h: float = Field(default=64.0, ge=1.0)
+    d_l: int = Field(default=128, ge=1)
+    tau_l: float = Field(default=4.0, ge=1.0)
+    s_h: tuple[int, int] = (4, 4)  # (variables, classes)
+    s_l: tuple[int, int] = (8, 8)
+    hidden: int = Field(default=128, ge=1)  # width of the prior/posterior/d^l-prediction MLPs
+    # RSSM: GRU widths (None → RSSM_LAYERS[kind]); stochastic state like the MTRSSM's lower level
+    rssm_layers: tuple[int, ...] | None = None
+    # loss L_WM
+    beta: float = Field(default=1.0, ge=0.0)
+    kl_balance: float = Field(default=0.8, ge=0.0, le=1.0)
+    free_nats: float = Field(default=1.0, ge=0.0)
+    unimix: float = Field(default=0.01, ge=0.0, lt=1.0)
+    dl_pred_weight: float = Field(default=1.0, ge=0.0)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if len(self.enc_strides) != len(self.enc_channels):
+            raise ValueError(f"enc_strides must have {len(self.enc_channels)} entries like "
+                             f"enc_channels, got {self.enc_strides}")
+        h, w = self.image_hw
+        if h % 20 or w % 20:
+            raise ValueError(f"image_hw must be multiples of 20 (two ×2 pixel shuffles after a "
+                             f"stride-5 stem), got {self.image_hw}")
+        if self.kind != "mtrssm" and self.rssm_layers is None:
+            self.rssm_layers = RSSM_LAYERS[self.kind]
+        return self
+
+
+WORLD_MODEL_PRESETS: dict[str, dict] = {
+    "cpu": {"enc_channels": (8, 16, 32), "dec_channels": 8, "dec_res_blocks": 4},
+    "tiny": {"enc_channels": (4, 4, 8), "embed_dim": 16, "dec_channels": 4, "dec_res_blocks": 1,
+             "dec_seed_channels": 8, "d_h": 8, "d_l": 16, "s_h": (2, 3), "s_l": (3, 4),
+             "hidden": 16, "tau_h": 8.0, "tau_l": 2.0},
+}
+
+# the tiny RSSMs stay tiny too
+TINY_RSSM_LAYERS: dict[str, tuple[int, ...]] = {
+    "rssm": (16,), "rssm2": (8, 8), "rssm3": (8, 8, 8), "rssm-large": (32,)}
+
+
+def world_model_config(kind: str, preset: str = "paper", **overrides) -> WorldModelConfig:
+    """The config of model ``kind`` at ``preset``, with field ``overrides`` last."""
+    if kind not in RSSM_LAYERS and kind != "mtrssm":
+        raise ValueError(f"kind must be one of {['mtrssm', *RSSM_LAYERS]}, got {kind!r}")
+    base = WorldModelConfig(kind=kind)
+    cfg = presets.apply_preset(base, WORLD_MODEL_PRESETS, preset)
+    if preset == "tiny" and kind != "mtrssm":
+        cfg = cfg.model_copy(update={"rssm_layers": TINY_RSSM_LAYERS[kind]})
+    if overrides:
+        cfg = WorldModelConfig.model_validate({**cfg.model_dump(), **overrides})
+    return cfg
+
+
+class WorldModelTrainConfig(_Strict):
+    """Trainer of L_WM. Windows and TBPTT are the paper's (Section IV-E/F); the rest Dreamer's.
+
+    ``updates`` counts optimizer steps, one per 50-step TBPTT chunk; a sampled 500-step
+    sub-window gives 10 chunks with the belief carried (detached) between them. The paper does not
+    state batch size, learning rate or duration; ``paper`` uses batch 16, 50,000 updates (≈ 40 M
+    image-steps, several GPU-hours at paper width).
+
+    ``cpu``: batch 16 → 8 and 50,000 → ``updates`` that fit ~15–20 min on one core (measured
+    ≈ 0.4 s an update at cpu width, batch 8 × 50 steps), learning rate 3e-4 → 1e-3 so the few
+    thousand updates one core affords converge. ``tiny``: tests.
+    """
+
+    batch_size: int = Field(default=16, ge=1)
+    seq_len: int = Field(default=500, ge=1)  # WORLD_MODEL_WINDOWS.sample
+    tbptt: int = Field(default=50, ge=1)
+    updates: int = Field(default=50_000, ge=1)
+    lr: float = Field(default=3e-4, gt=0)
+    grad_clip: float = Field(default=100.0, gt=0)
+    held_out: int = Field(default=1, ge=0)  # last episodes kept for evaluation
+    ckpt_every: int = Field(default=200, ge=1)  # updates, rounded up to a whole sub-window
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.seq_len % self.tbptt:
+            raise ValueError(f"seq_len must be a multiple of tbptt={self.tbptt}, "
+                             f"got {self.seq_len}")
+        return self
+
+
+WORLD_MODEL_TRAIN_PRESETS: dict[str, dict] = {
+    "cpu": {"batch_size": 8, "updates": 2500, "lr": 1e-3},
+    "tiny": {"batch_size": 2, "seq_len": 20, "tbptt": 10, "updates": 4, "lr": 1e-3,
+             "ckpt_every": 2},
+}
+
+
+class FeatureConfig(_Strict):
+    """Feature encoder f (Section IV-F): CNN (16, 32, 64) k3 s2 p1 + 3-layer MLP, 1,024 hidden.
+
+    Trained so that MSE(f(a), f(b)) (the mean over ``out_dim`` of squared differences, exactly the
+    extrinsic term of eq. EFE_sample) approximates the odometric distance (metres, heading folded in
+    via ``heading_m_per_rad``) between the poses where a and b were taken.
+
+    ``cpu``: MLP hidden 1,024 → 256 and the 64×8×10 map average-pooled to 4×5 before the MLP; at
+    paper size the first layer alone is 5,120 × 1,024 weights (21 MB), and the checkpoint ships in
+    the repository; f runs 12,800 times a decision at paper sampling.
+    """
+
+    image_hw: tuple[int, int] = presets.WORLD_MODEL_HW
+    channels: tuple[int, ...] = (16, 32, 64)
+    pool_hw: tuple[int, int] | None = None  # None: flatten the whole map (paper)
+    hidden: int = Field(default=1024, ge=1)
+    out_dim: int = Field(default=64, ge=1)
+    heading_m_per_rad: float = Field(default=0.5, ge=0.0)
+
+
+FEATURE_PRESETS: dict[str, dict] = {
+    "cpu": {"hidden": 256, "pool_hw": (4, 5)},
+    "tiny": {"channels": (4, 4, 8), "hidden": 16, "out_dim": 8, "pool_hw": (2, 2)},
+}
+
+
+class FeatureTrainConfig(_Strict):
+    """Pairs (a, b) are drawn within one episode, |t_a - t_b| ≤ ``max_gap`` steps: odometry is
+    only consistent inside an episode, and a bounded gap bounds its drift while 400 steps (80 s,
+    up to ~24 m driven) still spans the whole room, revisits included.
+
+    ``cpu``: 20,000 → ``updates`` that fit ~10 min on one core, batch 128 pairs → 64.
+    """
+
+    batch_size: int = Field(default=128, ge=2)
+    updates: int = Field(default=20_000, ge=1)
+    lr: float = Field(default=3e-4, gt=0)
+    max_gap: int = Field(default=400, ge=1)
+    held_out: int = Field(default=1, ge=0)
+    eval_pairs: int = Field(default=4000, ge=10)
+    ckpt_every: int = Field(default=500, ge=1)
+    seed: int = 0
+
+
+FEATURE_TRAIN_PRESETS: dict[str, dict] = {
+    "cpu": {"batch_size": 64, "updates": 3000, "lr": 1e-3},
+    "tiny": {"batch_size": 8, "updates": 4, "lr": 1e-3, "max_gap": 20, "eval_pairs": 50,
+             "ckpt_every": 2},
+}
