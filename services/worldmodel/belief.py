@@ -111,3 +111,41 @@ def kl_loss(q: torch.Tensor, p: torch.Tensor, balance: float, free_nats: float) 
     dyn = kl_categorical(q.detach(), p).clamp_min(free_nats)
     rep = kl_categorical(q, p.detach()).clamp_min(free_nats)
     return balance * dyn + (1.0 - balance) * rep
+
+
+# ----------------------------------------------------------------- steps shared by all models
+
+
+def observe_step(model, belief: Belief, action_prev: torch.Tensor,
+                 obs: torch.Tensor, generator: torch.Generator | None = None
+                 ) -> tuple[Belief, dict]:
+    """One filtering step: prior transition, then q^l(s^l | d^l, e(o)) and a sample from it.
+
+    ``obs`` is an image (B, 3, H, W) in [0, 1] or an embedding (B, E). stats holds the prior and
+    posterior probabilities (and the model's ``extra``) and ``kl_l`` (B,) = KL[q^l ‖ p^l].
+    """
+    embed = model.encode(obs) if obs.dim() == 4 else obs
+    pred, prior_l, extra = model.predict(belief, action_prev, generator=generator)
+    post_l = model.posterior(pred, embed)
+    s_l = sample_st(post_l, generator=generator)
+    stats = {"prior_l": prior_l, "post_l": post_l, "kl_l": kl_categorical(post_l, prior_l),
+             **extra}
+    return pred._replace(s_l=s_l), stats
+
+
+def imagine_step(model, belief: Belief, action_prev: torch.Tensor,
+                 generator: torch.Generator | None = None) -> Belief:
+    """One open-loop step: s^h from q^h (as in Fig. 4), ŝ^l from the lower prior p^l(s^l | d^l)."""
+    pred, prior_l, _ = model.predict(belief, action_prev, generator=generator)
+    return pred._replace(s_l=sample_st(prior_l, generator=generator))
+
+
+def recon_loss(model, beliefs: Belief, images: torch.Tensor) -> torch.Tensor:
+    """−log p(o_t | z_t) up to a constant: summed squared error per image, (B, T).
+
+    ``beliefs`` holds (B, T, ·) tensors; all B·T images are decoded in one batch.
+    """
+    b, t = images.shape[:2]
+    flat = Belief(*(x.flatten(0, 1) for x in beliefs))
+    recon = model.decode(flat)
+    return (recon - images.flatten(0, 1)).pow(2).sum((1, 2, 3)).view(b, t)

@@ -1,0 +1,114 @@
+"""Diffusion policy p(a_t | o_t) (Section III-C, eqs. seq, loss_DP, DP; Section IV-F).
+
+a_t = a_{t-2}, a_{t-1}, a_t, …, a_{t+T_F-1}: the two most recent actions and T_F = 64 future ones
+(dataset index convention: a_t is the command executed from frame t to t+1, so at decision time t,
+with o_{t-1}, o_t observed, the two most recent actions are a_{t-2}, a_{t-1}).
+
+How the 66 steps meet the UNet: the sequence is padded at the end to ``cfg.horizon`` (68 for the
+paper's three levels, the last action repeated) and the padding is dropped after sampling and
+ignored by the loss.
+
+How the past actions are used: they are known, so they are *inpainted*: in training the first two
+positions of a_{t,k} are set to their clean values and the loss covers only the future steps; in
+sampling they are reset to the clean past before every reverse step (Diffuser-style conditioning).
+The candidates therefore start exactly from what the robot did, as the paper's sequence implies.
+
+Training: ε-prediction MSE (eq. loss_DP) with K = 100 DDPM steps on the squared-cosine schedule
+(Diffusion Policy's default; the paper does not name one). Inference: DDIM with K = 10, all
+candidates of one call in one batched forward pass per step, EMA weights (see checkpoint.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from services.policy.actions import (ActionNormalizer, check_past, clip_velocity,
+                                     prepare_images)
+from services.policy.config import DiffusionConfig
+from services.policy.ddim import NoiseSchedule
+from services.policy.obs_encoder import ObsEncoder
+from services.policy.unet1d import ConditionalUnet1D
+
+
+def make_generator(seed: int | None) -> torch.Generator:
+    gen = torch.Generator()
+    gen.manual_seed(int(seed) if seed is not None else int(torch.seed()))
+    return gen
+
+
+class DiffusionPolicy(nn.Module):
+    """ε_θ(o_t, a_{t,k}, k) with its encoder, schedule and action normaliser."""
+
+    kind = "diffusion"
+
+    def __init__(self, cfg: DiffusionConfig, noise_draws: int = 1) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = ObsEncoder(cfg)
+        self.unet = ConditionalUnet1D(2, cfg.cond_dim, cfg.down_dims, cfg.step_embed_dim,
+                                      cfg.kernel_size, cfg.n_groups)
+        self.normalizer = ActionNormalizer()
+        self.schedule = NoiseSchedule(cfg.train_steps, cfg.beta_schedule, cfg.beta_start,
+                                      cfg.beta_end, cfg.clip_sample)
+        self.noise_draws = noise_draws
+
+    def _pad(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 2 + T_F, 2) → (B, horizon, 2), the last step repeated."""
+        extra = self.cfg.horizon - x.shape[1]
+        return torch.cat([x, x[:, -1:].expand(-1, extra, -1)], 1) if extra else x
+
+    def loss(self, images: torch.Tensor, actions: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        """eq. (loss_DP): MSE(ε_k, ε_θ(o_t, a_{t,k}, k)). images (B, 2, H, W, 3) uint8,
+        actions (B, 2 + T_F, 2) raw m/s, rad/s."""
+        r, p, s = self.noise_draws, self.cfg.past_steps, self.cfg.seq_len
+        cond = self.encoder(images).repeat_interleave(r, 0)  # (B·r, C)
+        x0 = self._pad(self.normalizer.normalize(actions)).repeat_interleave(r, 0)
+        b = x0.shape[0]
+        k = torch.randint(0, self.cfg.train_steps, (b,), generator=generator).to(x0.device)
+        eps = torch.randn(x0.shape, generator=generator).to(x0)
+        xk = self.schedule.add_noise(x0, eps, k)
+        lo = 0
+        if self.cfg.inpaint_past and p:
+            xk = torch.cat([x0[:, :p], xk[:, p:]], 1)
+            lo = p
+        pred = self.unet(xk, k, cond)
+        return ((pred - eps)[:, lo:s] ** 2).mean()
+
+    @torch.no_grad()
+    def sample(self, cond: torch.Tensor, past: torch.Tensor,
+               generator: torch.Generator) -> torch.Tensor:
+        """DDIM reverse process. cond (B, C), past (B, 2, 2) normalised → (B, horizon, 2)."""
+        p, steps = self.cfg.past_steps, self.cfg.infer_steps
+        shape = (cond.shape[0], self.cfg.horizon, 2)
+        x = torch.randn(shape, generator=generator).to(cond)  # a_{t,K} ~ N(0, I)
+        inpaint = self.cfg.inpaint_past and p > 0
+        for k in self.schedule.timesteps(steps):
+            if inpaint:  # 1. the known past actions, clean, at every step
+                x[:, :p] = past
+            kk = torch.full((shape[0],), k, dtype=torch.long, device=cond.device)
+            eps = self.unet(x, kk, cond)  # 2. predicted noise
+            noise = torch.randn(shape, generator=generator).to(cond) if self.cfg.eta > 0 else None
+            x = self.schedule.ddim_step(eps, k, x, steps, self.cfg.eta, noise)  # 3. step
+        if inpaint:
+            x[:, :p] = past
+        return x
+
+    @torch.no_grad()
+    def propose(self, images, past_actions, num_candidates: int, seed: int | None = None,
+                n: int = 0) -> np.ndarray:
+        """images (2, H, W, 3) uint8 [o_{t-1}, o_t], past (2, 2) → (num, 2 + T_F, 2) float32."""
+        if num_candidates < 1:
+            raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
+        past_np = check_past(past_actions, self.cfg.past_steps)
+        device = self.normalizer.a_min.device
+        imgs = torch.from_numpy(prepare_images(images, self.cfg.image_hw)).to(device)
+        cond = self.encoder(imgs[None]).expand(num_candidates, -1)  # encode once, (n, C)
+        past = self.normalizer.normalize(torch.from_numpy(past_np).to(device))
+        x = self.sample(cond, past[None].expand(num_candidates, -1, -1), make_generator(seed))
+        a = clip_velocity(self.normalizer.unnormalize(x[:, : self.cfg.seq_len]).cpu().numpy())
+        if self.cfg.past_steps:
+            a[:, : self.cfg.past_steps] = past_np  # exactly what was executed
+        return a  # (n, 2 + T_F, 2)

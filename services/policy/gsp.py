@@ -1,0 +1,71 @@
+"""Gaussian sampling policy (GSP), the paper's policy ablation (Section IV-G, "Gaussian Sampling
+Policy"): the diffusion policy's observation encoder, then an MLP giving the mean and the
+log-variance of the T_F future velocities; candidates are samples of that diagonal Gaussian.
+
+Trained by the Gaussian negative log-likelihood of the normalised future actions,
+NLL = ½ [log σ² + (a − μ)² / σ²] averaged over steps and dimensions. The MLP also sees the two
+past actions (normalised), the same information the diffusion policy is conditioned on.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from services.policy.actions import (ActionNormalizer, check_past, clip_velocity,
+                                     prepare_images)
+from services.policy.config import GSPConfig
+from services.policy.diffusion import make_generator
+from services.policy.obs_encoder import ObsEncoder
+
+
+class GaussianSamplingPolicy(nn.Module):
+    kind = "gsp"
+
+    def __init__(self, cfg: GSPConfig, noise_draws: int = 1) -> None:
+        super().__init__()
+        del noise_draws  # a diffusion-training knob; the trainer passes it to every kind
+        self.cfg = cfg
+        self.encoder = ObsEncoder(cfg)
+        dims = [cfg.cond_dim + 2 * cfg.past_steps, *cfg.hidden]
+        layers: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            layers += [nn.Linear(a, b), nn.Mish()]
+        layers.append(nn.Linear(dims[-1], 2 * cfg.future_steps * 2))
+        self.mlp = nn.Sequential(*layers)
+        self.normalizer = ActionNormalizer()
+
+    def forward(self, images: torch.Tensor, past: torch.Tensor):
+        """images (B, 2, H, W, 3) uint8, past (B, 2, 2) normalised → μ, log σ² (B, T_F, 2)."""
+        h = torch.cat([self.encoder(images), past.flatten(1)], -1)
+        mean, raw = self.mlp(h).reshape(-1, 2, self.cfg.future_steps, 2).unbind(1)
+        # Bounded log-variance keeps the NLL finite without clamping away the gradient.
+        lo, hi = self.cfg.min_logvar, self.cfg.max_logvar
+        return mean, lo + (hi - lo) * torch.sigmoid(raw)
+
+    def loss(self, images: torch.Tensor, actions: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        """Gaussian NLL of the future. actions (B, 2 + T_F, 2) raw."""
+        x = self.normalizer.normalize(actions)
+        p = self.cfg.past_steps
+        mean, logvar = self(images, x[:, :p])
+        target = x[:, p:]
+        return 0.5 * (logvar + (target - mean) ** 2 / logvar.exp()).mean()
+
+    @torch.no_grad()
+    def propose(self, images, past_actions, num_candidates: int, seed: int | None = None,
+                n: int = 0) -> np.ndarray:
+        """images (2, H, W, 3) uint8, past (2, 2) → (num, 2 + T_F, 2) float32."""
+        if num_candidates < 1:
+            raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
+        past_np = check_past(past_actions, self.cfg.past_steps)
+        device = self.normalizer.a_min.device
+        imgs = torch.from_numpy(prepare_images(images, self.cfg.image_hw)).to(device)
+        past = self.normalizer.normalize(torch.from_numpy(past_np).to(device))
+        mean, logvar = self(imgs[None], past[None])  # (1, T_F, 2)
+        z = torch.randn((num_candidates, *mean.shape[1:]), generator=make_generator(seed))
+        x = mean + (0.5 * logvar).exp() * z.to(mean)
+        future = clip_velocity(self.normalizer.unnormalize(x).cpu().numpy())
+        past_rep = np.broadcast_to(past_np, (num_candidates, *past_np.shape))
+        return np.concatenate([past_rep, future], 1).astype(np.float32)  # (n, 2 + T_F, 2)
