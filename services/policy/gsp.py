@@ -1,4 +1,4 @@
-"""Gaussian sampling policy (GSP), the paper's policy ablation (Section IV-G, "Gaussian Sampling
+"""Gaussian sampling policy (GSP), the paper's policy ablation (Section IV-I, "Gaussian Sampling
 Policy"): the diffusion policy's observation encoder, then an MLP giving the mean and the
 log-variance of the T_F future velocities; candidates are samples of that diagonal Gaussian.
 

@@ -11,7 +11,6 @@ import threading
 import time
 
 from aifnav import presets, ros_msgs
-from aifnav.data.dataset import resize
 from services.robot_bridge.frame import Frame
 
 log = logging.getLogger(__name__)
@@ -27,7 +26,7 @@ class Ros2Backend:
         self.compressed = compressed
         self.stamped = stamped
         self.camera_hw = camera_hw
-        self.typestore = ros_msgs.make_typestore(distro)
+        self.distro = distro
         self._lock = threading.Lock()
         self._image = None
         self._image_stamp = 0.0
@@ -41,21 +40,21 @@ class Ros2Backend:
 
     def on_image(self, payload: bytes) -> None:
         if self.compressed:
-            rgb = ros_msgs.decode_compressed_image(payload, typestore=self.typestore)
+            rgb = ros_msgs.decode_compressed_image(payload, distro=self.distro)
         else:
-            rgb = ros_msgs.decode_image(payload, typestore=self.typestore)
-        rgb = resize(rgb, self.camera_hw)
+            rgb = ros_msgs.decode_image(payload, distro=self.distro)
+        rgb = ros_msgs.fit_camera(rgb, self.camera_hw)  # the bag importer's mode too
         with self._lock:
             self._image, self._image_stamp = rgb, time.time()
 
     def on_odom(self, payload: bytes) -> None:
-        x, y, yaw, _ = ros_msgs.decode_odometry(payload, typestore=self.typestore)
+        x, y, yaw, _ = ros_msgs.decode_odometry(payload, distro=self.distro)
         with self._lock:
             self._odom = (x, y, yaw)
 
     def on_hazard(self, payload: bytes) -> None:
         """A bump counts once per onset: a vector with a BUMP after one without."""
-        bumping = ros_msgs.BUMP in ros_msgs.decode_hazards(payload, typestore=self.typestore)
+        bumping = ros_msgs.BUMP in ros_msgs.decode_hazards(payload, distro=self.distro)
         with self._lock:
             if bumping and not self._bumping:
                 self.collisions += 1
@@ -65,7 +64,7 @@ class Ros2Backend:
     # ---- bridge → robot
 
     def command(self, v: float, w: float) -> bytes:
-        return ros_msgs.encode_twist(v, w, stamped=self.stamped, typestore=self.typestore,
+        return ros_msgs.encode_twist(v, w, stamped=self.stamped, distro=self.distro,
                                      stamp=time.time())
 
     def frame(self) -> Frame | None:

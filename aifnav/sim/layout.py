@@ -1,0 +1,157 @@
+"""The room of the paper's Section IV-B as data: walls, furniture placements, variants.
+
+Room frame: metres, x ∈ [0, ROOM_W] (the 4.7 m side), y ∈ [0, ROOM_L] (the 6.3 m side), z up,
+yaw 0 = +x, counter-clockwise positive. The entrance wall (door, whiteboard) is y = 0; desks with
+identical black desk chairs line the west (x = 0), north (y = ROOM_L) and east (x = ROOM_W) walls;
+a meeting table with dining chairs stands in the centre; four stools (two red, one black, one
+green) are the landmarks.
+
+The three desk runs are built from the same desk module and centred on the three start
+locations (see :mod:`aifnav.sim.patterns`), so a robot facing any of them sees nearly the same
+picture: this is the perceptual aliasing the paper's exploration has to resolve. Small seeded
+jitter (chair yaw and offset, which desks carry a laptop) keeps the runs from being pixel-equal,
+as in a real office.
+
+Nothing here imports MuJoCo; :mod:`aifnav.sim.scene` turns these placements into geoms.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+ROOM_W = 4.7  # m, x extent
+ROOM_L = 6.3  # m, y extent
+ROOM_H = 2.6  # m
+
+DESK_DEPTH = 0.6
+DESK_WIDTH = 1.2
+CHAIR_FROM_WALL = 0.7  # desk-chair centre, pushed half under the desk
+TABLE_XY = (2.35, 3.2)  # meeting-table centre
+TABLE_LEN = 1.4  # along y
+TABLE_WID = 0.8  # along x
+
+# Desk runs: the lateral centres of the three desks on each chair-lined wall.
+WEST_DESKS_Y = (2.7, 3.9, 5.1)
+EAST_DESKS_Y = (2.7, 3.9, 5.1)
+NORTH_DESKS_X = (1.15, 2.35, 3.55)
+
+COLORS: dict[str, tuple[float, float, float]] = {
+    "red": (0.78, 0.07, 0.07),
+    "black": (0.05, 0.05, 0.055),
+    "green": (0.08, 0.55, 0.18),
+    "blue": (0.08, 0.22, 0.85),
+    "yellow": (0.95, 0.78, 0.05),
+    "white": (0.92, 0.92, 0.9),
+    "orange": (0.95, 0.45, 0.05),
+    "purple": (0.5, 0.12, 0.6),
+}
+
+
+@dataclass(frozen=True)
+class Item:
+    """One piece of furniture. ``yaw`` is the direction its front faces (a chair: where the sitter
+    looks; a desk: towards the room). ``style`` picks a small visual variant (desk clutter)."""
+
+    kind: str
+    name: str
+    x: float
+    y: float
+    yaw: float = 0.0
+    color: str | None = None
+    style: int = 0
+
+
+STOOLS: tuple[Item, ...] = (
+    Item("stool", "red_a", 0.95, 1.25, color="red"),
+    Item("stool", "red_b", 3.35, 4.75, color="red"),
+    Item("stool", "black", 2.3, 1.2, color="black"),
+    Item("stool", "green", 3.65, 1.15, color="green"),
+)
+
+# Unseen-obstacle variant (paper Section IV, "additional robustness"): stools in colours the
+# training data never showed, standing in the views of the two cases that see stools at both
+# the start and the goal (see patterns.UNSEEN_CASES).
+UNSEEN_STOOLS: tuple[Item, ...] = (
+    Item("stool", "blue", 1.6, 1.75, color="blue"),
+    Item("stool", "yellow", 3.0, 1.75, color="yellow"),
+)
+
+
+def _desk_run(wall: str, centres: tuple[float, ...], rng: np.random.Generator) -> list[Item]:
+    """Desks against ``wall`` with one identical black chair each (pushed towards the desk)."""
+    items = []
+    for i, c in enumerate(centres):
+        if wall == "west":
+            dx, dy, yaw, chair = (DESK_DEPTH / 2, c, 0.0, (CHAIR_FROM_WALL, c))
+        elif wall == "east":
+            dx, dy, yaw, chair = (ROOM_W - DESK_DEPTH / 2, c, math.pi, (ROOM_W - CHAIR_FROM_WALL, c))
+        elif wall == "north":
+            dx, dy, yaw, chair = (c, ROOM_L - DESK_DEPTH / 2, -math.pi / 2,
+                                  (c, ROOM_L - CHAIR_FROM_WALL))
+        else:
+            raise ValueError(f"wall must be west/east/north, got {wall!r}")
+        # Only one desk of the three differs (a laptop instead of a monitor), at a different
+        # index per wall, so the runs alias without being copies.
+        style = 1 if i == {"west": 0, "north": 2, "east": 1}[wall] else 0
+        items.append(Item("desk", f"desk_{wall}_{i}", dx, dy, yaw, style=style))
+        jitter_yaw = float(rng.uniform(-0.12, 0.12))
+        jitter = rng.uniform(-0.03, 0.03, size=2)
+        items.append(Item("desk_chair", f"chair_{wall}_{i}", chair[0] + float(jitter[0]),
+                          chair[1] + float(jitter[1]), yaw + math.pi + jitter_yaw))
+    return items
+
+
+def base_items() -> list[Item]:
+    """Every placement of the main room (deterministic)."""
+    rng = np.random.default_rng(7)
+    items: list[Item] = []
+    items += _desk_run("west", WEST_DESKS_Y, rng)
+    items += _desk_run("north", NORTH_DESKS_X, rng)
+    items += _desk_run("east", EAST_DESKS_Y, rng)
+    tx, ty = TABLE_XY
+    items.append(Item("table", "table", tx, ty, math.pi / 2))
+    # Dining chairs: two per long side tucked half under the top, one at each end.
+    side = TABLE_WID / 2 - 0.05
+    for i, dy in enumerate((-0.35, 0.35)):
+        items.append(Item("dining_chair", f"dining_w{i}", tx - side, ty + dy, 0.0))
+        items.append(Item("dining_chair", f"dining_e{i}", tx + side, ty + dy, math.pi))
+    end = TABLE_LEN / 2 + 0.2
+    items.append(Item("dining_chair", "dining_n", tx, ty + end, -math.pi / 2))
+    items.append(Item("dining_chair", "dining_s", tx, ty - end, math.pi / 2))
+    items += list(STOOLS)
+    items.append(Item("door", "door", 3.75, 0.0, math.pi / 2))
+    items.append(Item("whiteboard", "whiteboard", 1.55, 0.0, math.pi / 2))
+    items.append(Item("shelf", "shelf", 0.18, 0.95, 0.0))
+    items.append(Item("cabinet", "cabinet", ROOM_W - 0.22, 1.35, math.pi))
+    return items
+
+
+VARIANTS = ("main", "unseen")
+
+
+def items_for(variant: str = "main") -> list[Item]:
+    """Placements of ``variant``: ``main`` | ``unseen`` (adds the blue and yellow stools), each
+    optionally followed by colour swaps ``+swap:<stool>=<colour>``, e.g. ``main+swap:red_a=blue``.
+    """
+    base, *mods = variant.split("+")
+    if base not in VARIANTS:
+        raise ValueError(f"variant must start with one of {VARIANTS}, got {variant!r}")
+    items = base_items()
+    if base == "unseen":
+        items += list(UNSEEN_STOOLS)
+    for mod in mods:
+        if not mod.startswith("swap:") or "=" not in mod:
+            raise ValueError(f"variant modifier must be 'swap:<stool>=<colour>', got {mod!r}")
+        name, colour = mod[len("swap:"):].split("=", 1)
+        if colour not in COLORS:
+            raise ValueError(f"variant {variant!r}: colour must be one of {sorted(COLORS)}, "
+                             f"got {colour!r}")
+        stools = [i for i, it in enumerate(items) if it.kind == "stool" and it.name == name]
+        if not stools:
+            names = [it.name for it in items if it.kind == "stool"]
+            raise ValueError(f"variant {variant!r}: no stool named {name!r} (have {names})")
+        items[stools[0]] = replace(items[stools[0]], color=colour)
+    return items

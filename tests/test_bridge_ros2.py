@@ -1,0 +1,162 @@
+"""A fake TurtleBot 4 behind a zenoh router (standing in for zenoh-bridge-ros2dds), speaking CDR
+encoded and decoded with rosbags, against the real bridge service."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from aifnav import protocol, ros_msgs, transport
+from services.robot_bridge.ros2 import Ros2Backend
+from services.robot_bridge.service import Bridge, BridgeConfig
+
+
+class FakeTurtleBot:
+    """Publishes camera + odom (+ hazards) as CDR; records every cmd_vel Twist it receives."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.session = zenoh.open(transport.local_config(connect=endpoint, mode="client"))
+        self.cmds: list[tuple[float, float, float]] = []  # (time, v, w)
+        self.lock = threading.Lock()
+        self.sub = self.session.declare_subscriber(protocol.ROS_CMD_VEL, self._on_cmd)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._stream, daemon=True)
+
+    def _on_cmd(self, sample):
+        v, w = ros_msgs.decode_twist(sample.payload.to_bytes())
+        with self.lock:
+            self.cmds.append((time.monotonic(), v, w))
+
+    def _stream(self):
+        k = 0
+        while not self.stop.is_set():
+            rgb = np.full((250, 250, 3), (k * 7) % 255, np.uint8)  # OAK-D preview is square
+            self.session.put(protocol.ROS_IMAGE, ros_msgs.encode_image(rgb, stamp=time.time()))
+            self.session.put(protocol.ROS_ODOM, ros_msgs.encode_odometry(0.1 * k, 0.0, 0.2,
+                                                                         stamp=time.time()))
+            k += 1
+            self.stop.wait(1 / 15)
+
+    def bump(self, on: bool) -> None:
+        self.session.put(protocol.ROS_HAZARD, ros_msgs.encode_hazards([ros_msgs.BUMP] if on else []))
+
+    def commands_since(self, t0: float):
+        with self.lock:
+            return [c for c in self.cmds if c[0] >= t0]
+
+    def close(self):
+        self.stop.set()
+        self.thread.join()
+        self.sub.undeclare()
+        self.session.close()
+
+
+@pytest.fixture
+def robot_net(endpoint):
+    router_conf = transport.local_config(listen=endpoint, mode="router")
+    router = zenoh.open(router_conf)
+    bot = FakeTurtleBot(endpoint)
+    bot.thread.start()
+    bridge_session = zenoh.open(transport.local_config(connect=endpoint))
+    bridge = Bridge(bridge_session, Ros2Backend(), BridgeConfig(backend="ros2")).start()
+    user = zenoh.open(transport.local_config(connect=endpoint, mode="client"))
+    obs = []
+    user.declare_subscriber(protocol.key_obs(), lambda s: obs.append(
+        protocol.decode(protocol.Observation, s.payload.to_bytes())))
+    time.sleep(1.0)
+    yield bot, bridge, user, obs
+    bridge.close()
+    for s in (user, bridge_session):
+        s.close()
+    bot.close()
+    router.close()
+
+
+def _plan(v, w, steps, dt=0.2, pid="p1"):
+    return protocol.Plan(plan_id=pid, actions=np.tile([[v, w]], (steps, 1)), dt=dt).encode()
+
+
+def test_camera_and_odom_become_observations(robot_net):
+    bot, bridge, user, obs = robot_net
+    time.sleep(0.6)
+    assert len(obs) >= 2
+    o = obs[-1]
+    img = o.image.to_array()
+    assert img.shape == (240, 320, 3)  # resized from the 250x250 preview
+    assert o.odom.x > 0 and abs(o.odom.yaw - 0.2) < 1e-6
+    assert [x.step for x in obs] == sorted(x.step for x in obs)
+
+
+def test_plan_becomes_twist_at_10hz_then_zero_within_half_a_second(robot_net):
+    bot, bridge, user, obs = robot_net
+    t0 = time.monotonic()
+    user.put(protocol.key_plan(), _plan(0.2, -0.5, steps=5))  # 1.0 s of plan
+    time.sleep(1.8)
+    cmds = bot.commands_since(t0)
+    moving = [c for c in cmds if abs(c[1] - 0.2) < 1e-6 and abs(c[2] + 0.5) < 1e-6]
+    assert len(moving) >= 10, cmds  # >= 10 Hz over 1 s
+    gaps = np.diff([c[0] for c in moving])
+    assert gaps.max() < 0.15
+    t_end = moving[-1][0]
+    zeros = [c for c in cmds if c[0] > t_end]
+    assert zeros and all(c[1] == 0.0 and c[2] == 0.0 for c in zeros)
+    assert zeros[0][0] - t_end < 0.5
+    assert t_end - moving[0][0] == pytest.approx(1.0, abs=0.2)
+
+
+def test_selector_vanishing_stops_the_robot_within_half_a_second(robot_net):
+    bot, bridge, user, obs = robot_net
+    token = transport.declare_alive(user, protocol.DEFAULT_ROBOT, "selector", "full")
+    time.sleep(0.3)
+    user.put(protocol.key_plan(), _plan(0.25, 0.0, steps=50))  # 10 s of plan
+    time.sleep(0.5)
+    assert bot.commands_since(time.monotonic() - 0.2)[-1][1] == pytest.approx(0.25)
+    t_gone = time.monotonic()
+    token.undeclare()
+    time.sleep(0.8)
+    after = [c for c in bot.commands_since(t_gone) if c[1] == 0.0 and c[2] == 0.0]
+    assert after and after[0][0] - t_gone < 0.5
+    assert all(c[1] == 0.0 for c in bot.commands_since(after[0][0]))
+
+
+def test_bumps_count_once_per_onset(robot_net):
+    bot, bridge, user, obs = robot_net
+    for on in (True, True, False, True, False):
+        bot.bump(on)
+        time.sleep(0.05)
+    time.sleep(0.4)
+    state = transport.request(user, protocol.key_bridge_state(), protocol.BridgeStateRequest(),
+                              protocol.BridgeState, 2.0)
+    assert state.collisions == 2 and state.backend == "ros2"
+    assert any(o.collision for o in obs)
+
+
+@pytest.mark.parametrize("key", [protocol.key_plan(), protocol.key_episode(), protocol.ROS_IMAGE,
+                                 protocol.ROS_ODOM, protocol.ROS_HAZARD])
+def test_malformed_payloads_are_dropped_and_the_robot_stays_stopped(robot_net, key, caplog):
+    bot, bridge, user, obs = robot_net
+    t0 = time.monotonic()
+    for junk in (b"", b"\x00\x01garbage", msgpack.packb({"plan_id": 3})):
+        user.put(key, junk)
+    time.sleep(0.5)
+    assert all(c[1] == 0.0 and c[2] == 0.0 for c in bot.commands_since(t0))
+    assert any("malformed" in r.message for r in caplog.records)
+    state = transport.request(user, protocol.key_bridge_state(), protocol.BridgeStateRequest(),
+                              protocol.BridgeState, 2.0)
+    assert not state.plan_active
+    # still serving: a good plan after the junk is played
+    user.put(protocol.key_plan(), _plan(0.1, 0.1, steps=3))
+    time.sleep(0.4)
+    assert any(c[1] == pytest.approx(0.1) for c in bot.commands_since(t0))
+
+
+def test_malformed_state_query_is_answered_with_an_error(robot_net):
+    bot, bridge, user, obs = robot_net
+    replies = list(user.get(protocol.key_bridge_state(), payload=b"\x93junk", timeout=2.0))
+    assert replies and replies[0].err is not None
+    assert b"BridgeStateRequest" in replies[0].err.payload.to_bytes()
