@@ -3,8 +3,8 @@
 The recording is built so alignment can be checked independently of the importer: camera images
 (15 Hz) are solid colors unique per image and sit ≥ 25 ms from every 5 Hz grid point; cmd_vel
 (10 Hz) messages sit ≥ 30 ms from every step boundary and each is generated *for* a known step;
-odometry (20 Hz, midway between grid points) follows a linear trajectory whose yaw crosses ±π; the bumper is held for 0.45 s
-once and tapped once.
+odometry (20 Hz, midway between grid points) follows a linear trajectory whose yaw crosses ±π;
+the bumper is held for 0.45 s once and tapped once.
 """
 
 from __future__ import annotations

@@ -219,7 +219,7 @@ def plan_steps(s: Streams, cfg: ImportConfig) -> StepPlan:
     t = np.concatenate(times)
     # side='right' - 1: the latest message at or before t (ties count as received)
     image_index = np.searchsorted(s.image_t, t, side="right") - 1
-    lo = np.searchsorted(s.cmd_t, t - 0.05, side="left")
+    lo = np.searchsorted(s.cmd_t, t, side="left")
     hi = np.searchsorted(s.cmd_t, t + dt, side="left")
     actions = np.zeros((len(t), 2), np.float64)
     for k, (a, b) in enumerate(zip(lo, hi, strict=True)):

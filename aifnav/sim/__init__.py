@@ -1,0 +1,9 @@
+"""MuJoCo digital twin of the paper's room (DESIGN §5, paper Section IV-B).
+
+MuJoCo picks its OpenGL backend when it is first imported; offscreen rendering on a headless
+machine needs EGL, so it is the default here (set ``MUJOCO_GL`` yourself to override).
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")

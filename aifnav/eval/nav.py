@@ -1,0 +1,211 @@
+"""``aifnav eval nav``: navigation trials in the simulated room, the paper's Tables II–IV.
+
+Settings (paper Sections IV-G, IV-J):
+- ``main``: the 18 cases (3 start locations × {interior, wall} × 3 goals) × ``--trials``.
+- ``random``: random free start pose and a goal image taken at a random free pose, ``--trials``
+  trials in all (the paper's 36).
+- ``unseen``: two cases with stools in view, four conditions (unknown start / unknown goal / both /
+  known with only the unseen obstacle) × ``--trials``.
+
+Each trial drives the running services over Zenoh (or a stack this command launches with
+``--launch``), sim in lockstep, 1000-step limit, success = goal area entered. Results append to
+``trials.jsonl`` as they finish; a rerun skips finished trials.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aifnav import protocol, transport
+
+log = logging.getLogger("aifnav.eval.nav")
+
+METHODS = ("ours", "only-extrinsic", "only-epistemic", "rssm", "gsp", "cem")
+SETTINGS = ("main", "random", "unseen")
+
+
+def trial_specs(setting: str, trials: int, seed: int = 0, method: str = "ours"):
+    """Every TrialSpec of a setting, in a fixed order (the resume key is case_id + trial)."""
+    from aifnav.eval.trial import TrialSpec
+    from aifnav.sim import patterns as pt
+
+    specs = []
+    if setting == "main":
+        cases = pt.CASES
+        if method == "cem":  # the paper ran CEM on the nine no-uncertainty cases only
+            cases = [c for c in cases if not c.exploration]
+        for c in cases:
+            s, g = pt.PATTERNS[c.start], pt.PATTERNS[c.goal]
+            for k in range(trials):
+                specs.append(TrialSpec(str(c.case_id), (s.x, s.y, s.yaw), (g.x, g.y, g.yaw),
+                                       c.exploration, goal_pattern=c.goal, trial=k))
+    elif setting == "random":
+        from aifnav.sim.room import Room
+
+        rng = np.random.default_rng(10_000 + seed)
+        room = Room()
+        for k in range(trials):
+            start = pt.random_free_pose(rng, room)
+            goal = pt.random_goal_pose(rng, room)
+            specs.append(TrialSpec(f"random-{k}", tuple(start), tuple(goal), False, trial=0))
+        room.close()
+    elif setting == "unseen":
+        for case_id, start, goal, variant, goal_variant in pt.unseen_conditions():
+            s, g = pt.PATTERNS[start], pt.PATTERNS[goal]
+            for k in range(trials):
+                specs.append(TrialSpec(case_id, (s.x, s.y, s.yaw), (g.x, g.y, g.yaw),
+                                       s.role == "wall", variant=variant,
+                                       goal_variant=goal_variant, goal_pattern=goal, trial=k))
+    else:
+        raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
+    return specs
+
+
+def in_goal_fn(spec):
+    from aifnav.sim import patterns as pt
+
+    if spec.goal_pattern is not None:
+        return lambda pose: pt.in_goal_area(pose, spec.goal_pattern)
+    return lambda pose: pt.in_goal_pose_area(pose, spec.goal)
+
+
+def load_done(path: Path) -> dict[tuple[str, int], dict]:
+    done = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                row = json.loads(line)
+                done[(row["spec"]["case_id"], row["spec"]["trial"])] = row
+    return done
+
+
+def summarize(rows: list[dict]) -> dict:
+    def rate(sel):
+        return 100.0 * np.mean([r["success"] for r in sel]) if sel else float("nan")
+
+    exp = [r for r in rows if r["spec"]["exploration"]]
+    noexp = [r for r in rows if not r["spec"]["exploration"]]
+    return {"trials": len(rows), "success": rate(rows), "exp": rate(exp), "noexp": rate(noexp),
+            "n_exp": len(exp), "n_noexp": len(noexp),
+            "collisions": float(np.mean([r["collisions"] for r in rows])) if rows else float("nan"),
+            "steps": float(np.mean([r["steps"] for r in rows])) if rows else float("nan")}
+
+
+def table_markdown(method: str, setting: str, s: dict) -> str:
+    def f(v):
+        return "–" if v != v else f"{v:.1f}"
+
+    return "\n".join([
+        f"### {method} — {setting} setting ({s['trials']} trials)", "",
+        "| method | success % (all) | Exp | NoExp | collisions / trial | mean steps |",
+        "|---|---|---|---|---|---|",
+        f"| {method} | {f(s['success'])} | {f(s['exp'])} ({s['n_exp']}) | "
+        f"{f(s['noexp'])} ({s['n_noexp']}) | {s['collisions']:.3f} | {s['steps']:.0f} |", ""])
+
+
+def plot_trial(result, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from aifnav.sim.plot import draw_room
+
+    fig, ax = plt.subplots(figsize=(4.2, 5.4))
+    draw_room(ax, variant=result.spec.variant)
+    p = np.asarray(result.path).reshape(-1, 4)
+    if len(p):
+        ax.plot(p[:, 1], p[:, 2], "-", color="tab:blue", lw=1.5)
+        ax.plot(p[0, 1], p[0, 2], "o", color="tab:green")
+        ax.plot(p[-1, 1], p[-1, 2], "x", color="tab:red")
+    gx, gy, gyaw = result.spec.goal
+    ax.arrow(gx, gy, 0.3 * np.cos(gyaw), 0.3 * np.sin(gyaw), width=0.04, color="gold")
+    ax.set_title(f"case {result.spec.case_id} #{result.spec.trial}: "
+                 f"{'success' if result.success else 'fail'} ({result.steps} steps)", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--method", choices=METHODS, default="ours")
+    parser.add_argument("--setting", choices=SETTINGS, default="main")
+    parser.add_argument("--trials", type=int, default=2, help="trials per case")
+    parser.add_argument("--max-steps", type=int, default=1000)
+    parser.add_argument("--out", default="results/nav")
+    parser.add_argument("--launch", action="store_true",
+                        help="start the method's whole stack as processes (else use running ones)")
+    parser.add_argument("--models", default=None, help="checkpoint folder for --launch")
+    parser.add_argument("--M", type=int, default=None)
+    parser.add_argument("--N", type=int, default=None)
+    parser.add_argument("--limit", type=int, default=None, help="run at most this many trials")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
+    transport.add_zenoh_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from aifnav.eval.trial import render_goal, run_trial
+    from services.client.service import open_client
+
+    out = Path(args.out) / f"{args.method}-{args.setting}"
+    (out / "plots").mkdir(parents=True, exist_ok=True)
+    jsonl = out / "trials.jsonl"
+    done = load_done(jsonl)
+    specs = trial_specs(args.setting, args.trials, args.seed, args.method)
+    todo = [s for s in specs if (s.case_id, s.trial) not in done]
+    if args.limit is not None:
+        todo = todo[: args.limit]
+    log.info("%s/%s: %d trials, %d done, %d to run", args.method, args.setting, len(specs),
+             len(done), len(todo))
+    stack = None
+    if args.launch and todo:
+        from aifnav.stack import METHODS as STACKS
+        from aifnav.stack import Stack
+
+        spec = STACKS[args.method]
+        spec.robot, spec.M, spec.N, spec.seed = args.robot, args.M, args.N, args.seed
+        if args.models:
+            spec.models = Path(args.models)
+        stack = Stack(spec, out / "logs").start()
+        args.connect, args.mode, args.no_multicast_scouting = [stack.endpoint], "client", True
+    session, client = open_client(args)
+    try:
+        client.wait_for(["bridge", "policy", "worldmodel", "selector"], timeout=180.0)
+        base_episode = int(time.time()) % 1_000_000 * 100
+        for i, spec in enumerate(tqdm(todo, desc=f"{args.method}/{args.setting}", unit="trial")):
+            if stack is not None:
+                stack.check()
+            spec.episode = base_episode + 2 * i
+            goal_rgb = render_goal(spec.goal, spec.goal_variant)
+            result = run_trial(client, spec, goal_rgb, args.max_steps, in_goal_fn(spec))
+            row = {**result.row(), "method": args.method, "setting": args.setting,
+                   "reports": result.reports}
+            with jsonl.open("a") as fh:
+                fh.write(json.dumps(row) + "\n")
+            np.save(out / "plots" / f"path_{spec.case_id}_{spec.trial}.npy",
+                    np.asarray(result.path, np.float32))
+            plot_trial(result, out / "plots" / f"case_{spec.case_id}_{spec.trial}.png")
+            log.info("case %s trial %d: %s in %d steps, %d collisions, %.0f s", spec.case_id,
+                     spec.trial, "success" if result.success else "fail", result.steps,
+                     result.collisions, result.wall_s)
+    finally:
+        client.close()
+        session.close()
+        if stack is not None:
+            stack.close()
+    rows = list(load_done(jsonl).values())
+    summary = summarize(rows)
+    md = table_markdown(args.method, args.setting, summary)
+    (out / "table.md").write_text(md)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(md)
+    return 0

@@ -1,0 +1,117 @@
+"""TurtleBot 4 in the twin: unicycle kinematics, footprint contact queries, wheel odometry.
+
+Kinematics (integrated in ``n`` Euler substeps of ``h = dt / n``)::
+
+    x   += v cos(yaw) h
+    y   += v sin(yaw) h
+    yaw += w h
+
+Contacts come from MuJoCo itself: the robot sits on slide-x / slide-y / hinge-yaw joints, a
+query writes ``qpos``, runs ``mj_kinematics`` + ``mj_collision`` and reads ``data.contact`` (all
+contacts involve the robot, see :mod:`aifnav.sim.scene`). ``contact.dist < 0`` is penetration;
+``0 ≤ dist < margin`` is the "touching" band.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+Pose = tuple[float, float, float]
+
+
+def wrap(a: float) -> float:
+    """Angle to (-π, π]."""
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+def unicycle_substeps(pose: Pose, v: float, w: float, dt: float, n: int) -> list[Pose]:
+    """The ``n`` poses after each substep (Euler, as the module docstring)."""
+    x, y, yaw = pose
+    h = dt / n
+    out = []
+    for _ in range(n):
+        x += v * math.cos(yaw) * h
+        y += v * math.sin(yaw) * h
+        yaw += w * h
+        out.append((x, y, yaw))
+    return out
+
+
+class ContactQuery:
+    """Footprint-vs-room queries on one ``MjData`` (the robot's joints are the first three)."""
+
+    def __init__(self, model, data, geom_name: str = "robot_footprint") -> None:
+        import mujoco
+
+        self._mj = mujoco
+        self.model, self.data = model, data
+        self.geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, geom_name)
+        if self.geom < 0:
+            raise ValueError(f"model has no geom named {geom_name!r}")
+        self.margin = float(model.geom_margin[self.geom])
+        adr = [model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j)]
+               for j in ("robot_x", "robot_y", "robot_yaw")]
+        if adr != [0, 1, 2]:
+            raise ValueError(f"robot joints must be qpos[0:3], got addresses {adr}")
+
+    def _collide(self, pose: Pose) -> np.ndarray:
+        d = self.data
+        d.qpos[0], d.qpos[1], d.qpos[2] = pose
+        self._mj.mj_kinematics(self.model, d)
+        self._mj.mj_collision(self.model, d)
+        return d.contact.dist[: d.ncon]
+
+    def min_dist(self, pose: Pose) -> float:
+        """Signed distance to the nearest obstacle, capped at the contact margin."""
+        dist = self._collide(pose)
+        return float(dist.min()) if dist.size else self.margin
+
+    def distance(self, pose: Pose, max_dist: float) -> float:
+        """Signed clearance of the footprint at ``pose``, capped at ``max_dist`` (look-ahead)."""
+        self.model.geom_margin[self.geom] = max_dist
+        try:
+            dist = self._collide(pose)
+        finally:
+            self.model.geom_margin[self.geom] = self.margin
+        return float(dist.min()) if dist.size else max_dist
+
+    def colliders(self, pose: Pose) -> list[str]:
+        """Names of the geoms the footprint penetrates at ``pose``."""
+        self._collide(pose)
+        d, names = self.data, []
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if c.dist < 0:
+                other = c.geom2 if c.geom1 == self.geom else c.geom1
+                names.append(self._mj.mj_id2name(self.model, self._mj.mjtObj.mjOBJ_GEOM, other)
+                             or f"geom{other}")
+        return names
+
+
+class WheelOdometry:
+    """Dead reckoning from the velocities the robot actually achieved, as wheel encoders would
+    report them: each step's (v, w) is scaled by ``1 + bias + noise``, with a per-episode bias
+    ~ N(0, (noise/2)²) (wheel-radius / track-width error, i.e. drift) and per-step noise
+    ~ N(0, noise²). The odometry frame is the pose at reset: it starts at (0, 0, 0), like the
+    robot's ``/odom`` after boot, so it never carries room coordinates (ground truth)."""
+
+    def __init__(self, rng: np.random.Generator, noise: float = 0.02) -> None:
+        if noise < 0:
+            raise ValueError(f"odom_noise must be ≥ 0, got {noise}")
+        self.rng, self.noise = rng, noise
+        self.reset()
+
+    def reset(self) -> None:
+        self.pose: Pose = (0.0, 0.0, 0.0)
+        self.bias = self.rng.normal(0.0, self.noise / 2, size=2) if self.noise else np.zeros(2)
+
+    def update(self, v: float, w: float, dt: float, n: int) -> Pose:
+        if self.noise:
+            eps = self.rng.normal(0.0, self.noise, size=2)
+            v *= 1.0 + self.bias[0] + eps[0]
+            w *= 1.0 + self.bias[1] + eps[1]
+        x, y, yaw = unicycle_substeps(self.pose, v, w, dt, n)[-1]
+        self.pose = (x, y, wrap(yaw))
+        return self.pose

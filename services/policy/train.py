@@ -1,0 +1,279 @@
+"""``aifnav train policy``: train the diffusion policy or the GSP (Sections IV-D, IV-F).
+
+Data (Section IV-D): 128-step windows every 32 steps of every training episode; each epoch draws one
+64-step sub-window from each window (``POLICY_WINDOWS``), so every frame appears as a condition.
+A drawn sub-window [t, t + 64) is the future a_t … a_{t+63}; the sample adds the two past actions
+a_{t-2}, a_{t-1} and the images o_{t-1}, o_t (a_t is the command executed from frame t to t+1, so
+a_{t-1} took o_{t-1} to o_t). Before an episode's first frame the robot stood still: past actions
+there are zero and o_{t-1} repeats o_t. The last episode is held out for validation (and eval).
+
+Outputs in ``--out``: the checkpoint (see checkpoint.py), ``loss.csv`` (step, epoch, split, loss)
+and ``loss.png``. ``--resume`` continues from the checkpoint there with its optimizer and EMA.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aifnav.presets import PRESET_NAMES
+
+log = logging.getLogger(__name__)
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--kind", choices=["diffusion", "gsp"], required=True)
+    parser.add_argument("--data", required=True, help="dataset directory (aifnav format)")
+    parser.add_argument("--preset", choices=PRESET_NAMES, default="cpu")
+    parser.add_argument("--out", required=True, help="checkpoint directory")
+    parser.add_argument("--resume", action="store_true", help="continue from --out")
+    parser.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
+    parser.add_argument("--max-minutes", type=float, default=None,
+                        help="stop (and save) after this wall-clock time; 0 = no limit")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--device", default="cpu")
+
+
+# --------------------------------------------------------------------------- samples
+
+
+def sample_indices(ep_start: int, t: int, past: int, future: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices of o_{t-1}, o_t and action indices a_{t-past} … a_{t+future-1}.
+
+    Indices before ``ep_start`` are -1 for actions (→ zero action) and clamped for frames.
+    """
+    frames = np.maximum(np.array([t - 1, t]), ep_start)
+    acts = np.arange(t - past, t + future)
+    return frames, np.where(acts < ep_start, -1, acts)
+
+
+class PolicySamples:
+    """Draws (images (B, 2, H, W, 3) uint8, actions (B, 2 + T_F, 2)) from policy windows."""
+
+    def __init__(self, dataset, episodes: list[int], cfg) -> None:
+        from aifnav.data.windows import POLICY_WINDOWS, WindowView
+
+        if cfg.future_steps > POLICY_WINDOWS.sample:
+            raise ValueError(f"future_steps must be <= {POLICY_WINDOWS.sample}, "
+                             f"got {cfg.future_steps}")
+        self.view = WindowView(dataset, POLICY_WINDOWS, episodes)
+        if len(self.view) == 0:
+            raise ValueError(f"episodes {episodes} hold no {POLICY_WINDOWS.window}-step window")
+        self.frames = dataset.frames(cfg.image_hw)
+        self.actions = dataset.actions
+        ep_of = np.zeros(len(dataset), np.int64)
+        for s, e in dataset.episodes:
+            ep_of[s:e] = s
+        self.ep_start = ep_of
+        self.cfg = cfg
+
+    def __len__(self) -> int:
+        return len(self.view)
+
+    def batch(self, windows: np.ndarray, rng: np.random.Generator):
+        imgs, acts = [], []
+        for i in windows:
+            t, _ = self.view.sample(int(i), rng)
+            f, a = sample_indices(int(self.ep_start[t]), t, self.cfg.past_steps,
+                                  self.cfg.future_steps)
+            imgs.append(self.frames[f])
+            acts.append(np.where((a >= 0)[:, None], self.actions[np.maximum(a, 0)], 0.0))
+        return np.stack(imgs), np.stack(acts).astype(np.float32)
+
+    def training_actions(self) -> np.ndarray:
+        """Every action of the training windows, for the normaliser's min/max."""
+        idx = np.unique(np.concatenate([np.arange(*self.view.window(i))
+                                        for i in range(len(self.view))]))
+        return self.actions[idx]
+
+
+# --------------------------------------------------------------------------- training
+
+
+def lr_at(step: int, cfg, total: int) -> float:
+    """Linear warm-up then cosine decay (Diffusion Policy's schedule)."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    frac = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, frac)))
+
+
+def evaluate(model, samples: PolicySamples, batch_size: int, seed: int = 1234) -> float:
+    """Mean loss over one fixed draw of every held-out window (fixed noise: comparable)."""
+    import torch
+
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    device = model.normalizer.a_min.device
+    idx = np.arange(len(samples))
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for b in range(0, len(idx), batch_size):
+            imgs, acts = samples.batch(idx[b:b + batch_size], rng)
+            loss = model.loss(torch.from_numpy(imgs).to(device), torch.from_numpy(acts).to(device),
+                              generator=gen)
+            total += float(loss) * len(imgs)
+            count += len(imgs)
+    return total / max(count, 1)
+
+
+def plot_losses(csv_path: Path, png_path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(csv_path.open()))
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for split, style in (("train", "-"), ("val", "o-")):
+        pts = [(int(r["step"]), float(r["loss"])) for r in rows if r["split"] == split]
+        if not pts:
+            continue
+        x, y = np.array(pts).T
+        if split == "train" and len(y) > 20:  # smooth the noisy per-step loss
+            w = max(1, len(y) // 50)
+            y = np.convolve(y, np.ones(w) / w, mode="same")
+        ax.plot(x, y, style, label=split, ms=3)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    tmp = png_path.with_name(f".{png_path.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(png_path)
+
+
+def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", resume: bool = False,
+          epochs: int | None = None, max_minutes: float | None = None, device: str = "cpu",
+          progress: bool = True) -> dict:
+    """Train and checkpoint; returns {"step", "epoch", "train_loss", "val_loss"}."""
+    import torch
+    from tqdm import tqdm
+
+    from aifnav.data.dataset import Dataset
+    from aifnav.data.windows import split_episodes
+    from services.policy import checkpoint
+    from services.policy.config import model_config, train_config
+    from services.policy.registry import POLICIES
+
+    out = Path(out)
+    if resume:
+        meta = checkpoint.read_meta(out)
+        if meta["kind"] != kind:
+            raise ValueError(f"--resume: {out} holds a {meta['kind']!r} checkpoint, not {kind!r}")
+        cfg = type(model_config(kind)).model_validate(meta["config"])
+        tcfg = type(train_config(kind)).model_validate(meta["train"])
+    else:
+        cfg, tcfg = model_config(kind, preset), train_config(kind, preset)
+    overrides = {}
+    if epochs is not None:
+        overrides["epochs"] = epochs
+    if max_minutes is not None:
+        overrides["max_minutes"] = max_minutes
+    tcfg = tcfg.model_copy(update=overrides)
+
+    dataset = Dataset.open(data)
+    train_eps, val_eps = split_episodes(dataset, tcfg.held_out)
+    train_s, val_s = PolicySamples(dataset, train_eps, cfg), PolicySamples(dataset, val_eps, cfg)
+    log.info("%s: %d training windows (episodes %s), %d held-out (episodes %s)", kind,
+             len(train_s), train_eps, len(val_s), val_eps)
+
+    torch.manual_seed(tcfg.seed)
+    model = POLICIES[kind](cfg, noise_draws=tcfg.noise_draws).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    step, epoch0 = 0, 0
+    if resume:
+        _, weights = checkpoint.load_state(out, "model")
+        model.load_state_dict(weights)
+        ema = checkpoint.EMA(model, tcfg.ema_power, tcfg.ema_max_decay)
+        _, ema_w = checkpoint.load_state(out, "ema")
+        ema.model.load_state_dict(ema_w)
+        ema.step = int(meta.get("ema_step") or meta["step"])
+        checkpoint.load_optimizer(out, opt, meta["step"])
+        step, epoch0 = int(meta["step"]), int(meta["epoch"])
+        log.info("resumed %s at step %d, epoch %d", out, step, epoch0)
+    else:
+        model.normalizer.fit(train_s.training_actions())
+        ema = checkpoint.EMA(model, tcfg.ema_power, tcfg.ema_max_decay)
+        out.mkdir(parents=True, exist_ok=True)
+    log.info("%s (%s preset): %d parameters, normaliser %s", kind, preset,
+             sum(p.numel() for p in model.parameters()), model.normalizer.stats())
+
+    csv_path, png_path = out / "loss.csv", out / "loss.png"
+    if not resume or not csv_path.exists():
+        csv_path.write_text("step,epoch,split,loss\n")
+    steps_per_epoch = math.ceil(len(train_s) / tcfg.batch_size)
+    total = steps_per_epoch * tcfg.epochs
+    rng = np.random.default_rng(tcfg.seed + epoch0)
+    t_start = time.time()
+    train_loss, val_loss = float("nan"), float("nan")
+    epoch = epoch0
+
+    def save(ep: int) -> None:
+        checkpoint.save(out, model, tcfg, ema, opt, step=step, epoch=ep,
+                        extra={"preset": preset, "val_loss": val_loss, "train_loss": train_loss,
+                               "data": str(data)})
+        plot_losses(csv_path, png_path, f"{kind} ({preset})")
+
+    for epoch in range(epoch0, tcfg.epochs):
+        model.train()
+        order = rng.permutation(len(train_s))
+        bar = tqdm(range(steps_per_epoch), desc=f"{kind} epoch {epoch + 1}/{tcfg.epochs}",
+                   disable=not progress, mininterval=1.0 if sys.stderr.isatty() else 30.0,
+                   leave=False)
+        losses = []
+        with csv_path.open("a") as fh:
+            for b in bar:
+                imgs, acts = train_s.batch(order[b * tcfg.batch_size:(b + 1) * tcfg.batch_size],
+                                           rng)
+                for g in opt.param_groups:
+                    g["lr"] = lr_at(step, tcfg, total)
+                loss = model.loss(torch.from_numpy(imgs).to(device),
+                                  torch.from_numpy(acts).to(device))
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
+                opt.step()
+                ema.update(model)
+                step += 1
+                losses.append(float(loss))
+                fh.write(f"{step},{epoch + 1},train,{losses[-1]:.6f}\n")
+                bar.set_postfix(loss=f"{losses[-1]:.4f}")
+        train_loss = float(np.mean(losses))
+        timed_out = tcfg.max_minutes > 0 and time.time() - t_start > 60 * tcfg.max_minutes
+        last = epoch + 1 == tcfg.epochs or timed_out
+        if (epoch + 1) % tcfg.val_every == 0 or last:
+            val_loss = evaluate(ema.model, val_s, tcfg.batch_size)
+            with csv_path.open("a") as fh:
+                fh.write(f"{step},{epoch + 1},val,{val_loss:.6f}\n")
+        log.info("%s epoch %d/%d step %d: train %.4f val(EMA) %.4f  lr %.2e  %.0f s", kind,
+                 epoch + 1, tcfg.epochs, step, train_loss, val_loss, opt.param_groups[0]["lr"],
+                 time.time() - t_start)
+        if (epoch + 1) % tcfg.ckpt_every == 0 or last:
+            save(epoch + 1)
+        if timed_out:
+            log.info("stopping after %.1f min (max_minutes)", (time.time() - t_start) / 60)
+            break
+    else:
+        if epoch0 >= tcfg.epochs:
+            log.info("nothing to do: checkpoint already at epoch %d of %d", epoch0, tcfg.epochs)
+    return {"step": step, "epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss}
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+    result = train(args.kind, args.data, args.out, args.preset, args.resume, args.epochs,
+                   args.max_minutes, args.device)
+    log.info("done: %s", result)
+    return 0

@@ -1,0 +1,191 @@
+"""``aifnav serve worldmodel``: the belief, the goal, and the EFE terms (paper Section III-E).
+
+Per robot id it keeps the MTRSSM posterior up to date from ``aif/<robot>/obs`` (reset on
+``episode`` and on a bridge reset, i.e. step 0), holds the goal feature f(o_g) from
+``aif/<robot>/goal``, and answers ``aif/<robot>/worldmodel/efe`` with the per-step epistemic and
+extrinsic terms of each candidate and ``infer_ms``.
+
+Zenoh callbacks only enqueue; one worker thread owns the model, so observations are folded in
+order and an EFE query that asks for a belief at step ``min_belief_step`` waits (without blocking
+anything) until that observation has been folded in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from aifnav import protocol, transport
+
+log = logging.getLogger("aifnav.worldmodel")
+
+
+@dataclass
+class RobotState:
+    belief: object = None  # services.worldmodel.belief.Belief, batch 1
+    step: int = -1
+    episode: int = 0
+    goal_feature: object = None  # (D,) tensor
+    goal_name: str = ""
+    pending: list = field(default_factory=list)  # (deadline, query, request)
+
+
+class WorldModelService:
+    def __init__(self, session: zenoh.Session, engine, robots: list[str], kind: str) -> None:
+        self.session = session
+        self.engine = engine
+        self.kind = kind
+        self.robots = {r: RobotState(belief=engine.initial()) for r in robots}
+        self.inbox: queue.Queue = queue.Queue()
+        self.stop = threading.Event()
+        self._decls = []
+        for r in robots:
+            self._decls += [
+                session.declare_subscriber(protocol.key_obs(r), self._enqueue("obs", r)),
+                session.declare_subscriber(protocol.key_goal(r), self._enqueue("goal", r)),
+                session.declare_subscriber(protocol.key_episode(r), self._enqueue("episode", r)),
+                session.declare_queryable(protocol.key_efe(r), self._enqueue("efe", r)),
+                transport.declare_alive(session, r, "worldmodel", kind),
+            ]
+        self.thread = threading.Thread(target=self._work, name="worldmodel", daemon=True)
+
+    def start(self) -> WorldModelService:
+        self.thread.start()
+        log.info("world model %s up for robots %s on %s", self.kind, list(self.robots),
+                 self.engine.device)
+        return self
+
+    def close(self) -> None:
+        self.stop.set()
+        self.inbox.put(None)
+        self.thread.join(timeout=10.0)
+        for d in reversed(self._decls):
+            d.undeclare()
+
+    def _enqueue(self, what: str, robot: str):
+        def put(item) -> None:
+            self.inbox.put((what, robot, item))
+        return put
+
+    # ------------------------------------------------------------------ worker
+
+    def _work(self) -> None:
+        while not self.stop.is_set():
+            try:
+                item = self.inbox.get(timeout=0.1)
+            except queue.Empty:
+                item = ()
+            if item is None:
+                break
+            if item:
+                what, robot, obj = item
+                try:
+                    getattr(self, f"_on_{what}")(self.robots[robot], obj)
+                except Exception:  # noqa: BLE001 - one bad message must not kill the service
+                    log.exception("failed to handle %s for %s", what, robot)
+            for state in self.robots.values():
+                self._serve_pending(state)
+
+    def _on_obs(self, state: RobotState, sample: zenoh.Sample) -> None:
+        try:
+            obs = protocol.decode(protocol.Observation, transport.payload_bytes(sample))
+            image = obs.image.to_array("obs.image")
+        except protocol.ProtocolError as exc:
+            log.error("dropped malformed observation: %s", exc)
+            return
+        if obs.episode != state.episode or obs.step == 0 or obs.step <= state.step:
+            # a new episode, a bridge reset, or time going backwards: start from the prior
+            state.belief, state.episode = self.engine.initial(), obs.episode
+        elif obs.step != state.step + 1:
+            log.warning("observation gap: step %d after %d", obs.step, state.step)
+        state.belief = self.engine.observe(state.belief, obs.action, image)
+        state.step = obs.step
+
+    def _on_goal(self, state: RobotState, sample: zenoh.Sample) -> None:
+        try:
+            goal = protocol.decode(protocol.Goal, transport.payload_bytes(sample))
+            image = goal.image.to_array("goal.image")
+        except protocol.ProtocolError as exc:
+            log.error("dropped malformed goal: %s", exc)
+            return
+        state.goal_feature, state.goal_name = self.engine.feature(image), goal.name
+        log.info("goal set: %s", goal.name or "(unnamed)")
+
+    def _on_episode(self, state: RobotState, sample: zenoh.Sample) -> None:
+        try:
+            ep = protocol.decode(protocol.Episode, transport.payload_bytes(sample))
+        except protocol.ProtocolError as exc:
+            log.error("dropped malformed episode message: %s", exc)
+            return
+        state.belief, state.step, state.episode = self.engine.initial(), -1, ep.episode
+
+    def _on_efe(self, state: RobotState, query: zenoh.Query) -> None:
+        try:
+            req = protocol.decode(protocol.EfeRequest, transport.payload_bytes(query))
+            goal = None if req.goal is None else req.goal.to_array("goal.image")
+        except protocol.ProtocolError as exc:
+            query.reply_err(str(exc).encode())
+            return
+        if goal is None and state.goal_feature is None:
+            query.reply_err(b"EfeRequest.goal: none given and no goal set on this robot")
+            return
+        state.pending.append((time.monotonic() + 30.0, query, req, goal))
+
+    def _serve_pending(self, state: RobotState) -> None:
+        keep = []
+        for deadline, query, req, goal in state.pending:
+            stale = req.episode is not None and req.episode != state.episode
+            if not stale and state.step < req.min_belief_step:
+                if time.monotonic() < deadline:
+                    keep.append((deadline, query, req, goal))
+                else:
+                    query.reply_err(f"EfeRequest.min_belief_step: {req.min_belief_step} never "
+                                    f"reached (belief at step {state.step})".encode())
+                continue
+            if stale:
+                query.reply_err(f"EfeRequest.episode: {req.episode}, the belief is of episode "
+                                f"{state.episode}".encode())
+                continue
+            t0 = time.perf_counter()
+            goal_feature = state.goal_feature if goal is None else self.engine.feature(goal)
+            epistemic, extrinsic = self.engine.efe(state.belief, req.candidates, goal_feature,
+                                                   req.M, req.N, req.seed)
+            reply = protocol.EfeReply(epistemic=epistemic, extrinsic=extrinsic,
+                                      world_model=self.kind, belief_step=state.step,
+                                      infer_ms=(time.perf_counter() - t0) * 1e3)
+            query.reply(query.key_expr, reply.encode())
+        state.pending = keep
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", default="mtrssm",
+                        choices=["mtrssm", "rssm", "rssm2", "rssm3", "rssm-large"])
+    parser.add_argument("--checkpoint", required=True, help="world model checkpoint directory")
+    parser.add_argument("--feature", required=True, help="feature encoder f checkpoint directory")
+    parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    parser.add_argument("--robot", action="append", default=None,
+                        help="robot id to serve (repeatable; default tb4)")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
+    transport.add_zenoh_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.worldmodel.engine import Engine
+
+    engine = Engine.load(args.checkpoint, args.feature, args.device, args.threads)
+    if engine.kind != args.model:
+        raise SystemExit(f"--model {args.model} but {args.checkpoint} holds a {engine.kind}")
+    stop = transport.StopFlag().install()
+    with transport.open_session(transport.config_from_args(args)) as session:
+        service = WorldModelService(session, engine, args.robot or [protocol.DEFAULT_ROBOT],
+                                    engine.kind).start()
+        stop.wait()
+        service.close()
+    return 0
+
