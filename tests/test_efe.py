@@ -17,7 +17,7 @@ def test_precision_values():
     assert precision(1000) == pytest.approx(3.0)
     assert precision(-1e6) == pytest.approx(0.08)
     vals = [precision(n) for n in range(30)]
-    assert all(a < b for a, b in zip(vals, vals[1:]))
+    assert all(a < b for a, b in zip(vals[:-1], vals[1:], strict=True))
 
 
 def test_combine_modes():

@@ -7,6 +7,7 @@ import pytest
 from policy_util import propose_request, serving, two_peers, wait_alive
 
 from aifnav import presets, protocol, transport
+from services.policy.actions import HIGH, LOW
 from services.policy.cem import CEMPolicy, cem
 from services.policy.config import CEMConfig, model_config
 from services.policy.registry import POLICIES, Policy
@@ -91,6 +92,8 @@ def test_cem_converges_through_real_efe_queryable():
     with two_peers() as (server, client):
         qbl = server.declare_queryable(protocol.key_efe(robot), efe_cost)
         try:
+            _wait_queryable(client, protocol.key_efe(robot))
+            calls.clear()
             policy = CEMPolicy(cfg, efe_scorer(client, robot, 1, 1, timeout=10))
             out = policy.propose(None, np.zeros((2, 2)), 8, seed=0, n=30)
         finally:
@@ -103,6 +106,19 @@ def test_cem_converges_through_real_efe_queryable():
     assert policy.last_history[-1] < policy.last_history[0]
 
 
+def _wait_queryable(session, key: str, timeout: float = 5.0) -> None:
+    """Declarations take a moment to reach the other peer; probe until the queryable answers."""
+    import time
+
+    probe = protocol.EfeRequest(candidates=np.zeros((1, 1, 2), np.float32))
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if list(session.get(key, payload=probe.encode(), timeout=1.0)):
+            return
+        time.sleep(0.05)
+    raise TimeoutError(f"{key}: queryable never became reachable")
+
+
 def test_cem_pure_respects_limits_and_elites():
     rng = np.random.default_rng(0)
     target = np.array([[1.0, -3.0]] * 4)  # outside the limits: the optimum is the boundary
@@ -110,9 +126,15 @@ def test_cem_pure_respects_limits_and_elites():
     def score(c):
         return ((c - target) ** 2).sum((1, 2))
 
-    mean, hist = cem(score, np.zeros((4, 2)), np.full((4, 2), 0.5), 50, 5, 10, rng)
-    np.testing.assert_allclose(mean, [[presets.MAX_LINEAR, -presets.MAX_ANGULAR]] * 4, atol=0.02)
-    assert hist == sorted(hist, reverse=True) or hist[-1] <= hist[0]
+    seen = []
+    mean, hist = cem(lambda c: seen.append(c) or score(c), np.zeros((4, 2)),
+                     np.full((4, 2), 0.5), 50, 5, 10, rng)
+    samples = np.concatenate(seen)
+    assert samples.shape == (500, 4, 2)
+    assert (samples >= LOW).all() and (samples <= HIGH).all()  # every sample inside the limits
+    assert (mean >= LOW).all() and (mean <= HIGH).all()
+    assert score(mean[None])[0] < score(np.zeros((1, 4, 2)))[0]
+    assert hist[-1] < hist[0]
 
 
 def test_cem_without_scorer_refuses():

@@ -43,7 +43,8 @@ def room_coverage(pose: np.ndarray, cell: float = COVERAGE_CELL) -> float:
     nx = int(np.ceil((ROOM_X[1] - ROOM_X[0]) / cell))
     ny = int(np.ceil((ROOM_Y[1] - ROOM_Y[0]) / cell))
     hist, _, _ = np.histogram2d(pose[:, 0], pose[:, 1], bins=(nx, ny),
-                                range=(ROOM_X, (ROOM_Y[0], ROOM_Y[0] + ny * cell)))
+                                range=((ROOM_X[0], ROOM_X[0] + nx * cell),
+                                       (ROOM_Y[0], ROOM_Y[0] + ny * cell)))
     return float((hist > 0).mean())
 
 
@@ -105,6 +106,24 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def sheet_steps(n: int, count: int = 24) -> list[int]:
+    """``count`` steps spread evenly over [0, n), first and last included."""
+    return sorted(set(np.linspace(0, n - 1, min(count, n)).round().astype(int).tolist()))
+
+
+def sheet_canvas(frames: np.ndarray, steps: list[int], cols: int = 6,
+                 pad: int = 2) -> np.ndarray:
+    """Frames (N, H, W, 3) → one image with ``steps``' frames on a white grid, row-major."""
+    h, w = frames.shape[1:3]
+    rows, cols = int(np.ceil(len(steps) / cols)), min(cols, len(steps))
+    canvas = np.full((rows * (h + pad) + pad, cols * (w + pad) + pad, 3), 255, np.uint8)
+    for j, step in enumerate(steps):
+        r, c = divmod(j, cols)
+        y, x = pad + r * (h + pad), pad + c * (w + pad)
+        canvas[y: y + h, x: x + w] = frames[step]
+    return canvas
+
+
 def contact_sheet(ds: Dataset, path: Path, count: int = 24, cols: int = 6) -> list[int]:
     """Write a grid of ``count`` evenly spaced frames (largest size); returns their steps."""
     import matplotlib
@@ -113,19 +132,12 @@ def contact_sheet(ds: Dataset, path: Path, count: int = 24, cols: int = 6) -> li
     import matplotlib.pyplot as plt
 
     n = len(ds)
-    steps = sorted(set(np.linspace(0, n - 1, min(count, n)).round().astype(int).tolist()))
+    steps = sheet_steps(n, count)
     hw = max(ds.sizes, key=lambda s: s[0] * s[1])
-    frames = ds.frames(hw)
-    rows = int(np.ceil(len(steps) / cols))
+    pad, (h, w) = 2, hw
+    canvas = sheet_canvas(ds.frames(hw), steps, cols, pad)
     cols = min(cols, len(steps))
-    pad = 2
-    h, w = hw
-    canvas = np.full((rows * (h + pad) + pad, cols * (w + pad) + pad, 3), 255, np.uint8)
     episode_of = np.searchsorted(ds.episodes[:, 1], steps, side="right")
-    for j, step in enumerate(steps):
-        r, c = divmod(j, cols)
-        canvas[pad + r * (h + pad): pad + r * (h + pad) + h,
-               pad + c * (w + pad): pad + c * (w + pad) + w] = frames[step]
     scale = max(1.0, 160.0 / w)  # small frames are drawn larger so the labels fit
     fig = plt.figure(figsize=(canvas.shape[1] * scale / 100, canvas.shape[0] * scale / 100 + 0.4),
                      dpi=100)

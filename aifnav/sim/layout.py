@@ -28,8 +28,8 @@ ROOM_H = 2.6  # m
 
 DESK_DEPTH = 0.6
 DESK_WIDTH = 1.2
-CHAIR_FROM_WALL = 0.7  # desk-chair centre, pushed half under the desk
-TABLE_XY = (2.35, 3.2)  # meeting-table centre
+CHAIR_FROM_WALL = 0.62  # desk-chair centre, seat pushed a third under the desk
+TABLE_XY = (2.35, 2.95)  # meeting-table centre
 TABLE_LEN = 1.4  # along y
 TABLE_WID = 0.8  # along x
 
@@ -65,10 +65,10 @@ class Item:
 
 
 STOOLS: tuple[Item, ...] = (
-    Item("stool", "red_a", 0.95, 1.25, color="red"),
-    Item("stool", "red_b", 3.35, 4.75, color="red"),
-    Item("stool", "black", 2.3, 1.2, color="black"),
-    Item("stool", "green", 3.65, 1.15, color="green"),
+    Item("stool", "red_a", 0.95, 1.0, color="red"),
+    Item("stool", "red_b", 3.45, 4.6, color="red"),
+    Item("stool", "black", 2.3, 0.95, color="black"),
+    Item("stool", "green", 3.65, 1.05, color="green"),
 )
 
 # Unseen-obstacle variant (paper Section IV, "additional robustness"): stools in colours the

@@ -82,14 +82,11 @@ def desk_parts(style: int) -> list[Part]:
     ]
     if style == 0:
         parts += [
-            _box(0.09, 0.12, 0.008, -0.12, 0.05, 0.728, SCREEN, collide=False),
-            _box(0.015, 0.02, 0.07, -0.14, 0.05, 0.8, SCREEN, collide=False),
+            _box(0.015, 0.02, 0.08, -0.14, 0.05, 0.8, SCREEN, collide=False),
             _box(0.015, 0.28, 0.17, -0.12, 0.05, 0.99, SCREEN, collide=False),
-            _box(0.08, 0.22, 0.01, 0.12, 0.05, 0.73, (0.15, 0.15, 0.16), collide=False),
         ]
     else:
         parts += [
-            _box(0.12, 0.17, 0.01, 0.02, -0.1, 0.73, (0.7, 0.7, 0.72), collide=False),
             _box(0.01, 0.17, 0.12, -0.1, -0.1, 0.85, (0.7, 0.7, 0.72), collide=False),
             _box(0.11, 0.14, 0.03, -0.05, 0.3, 0.75, (0.9, 0.9, 0.88), collide=False),  # papers
         ]
@@ -97,22 +94,20 @@ def desk_parts(style: int) -> list[Part]:
 
 
 def desk_chair_parts() -> list[Part]:
-    """Black swivel chair: five-star base, gas pole, seat, backrest, armrests; faces local +x."""
-    parts = [_cyl(0.03, 0.17, 0, 0, 0.24, BLACK_CHAIR)]
+    """Black swivel chair: five-star base, gas pole, seat, backrest, armrests; faces local +x.
+    (Few parts on purpose: render time grows ~12 µs per geom on a software GL.)"""
+    parts = [_cyl(0.03, 0.19, 0, 0, 0.24, BLACK_CHAIR)]
     for k in range(5):
         a = 2 * math.pi * k / 5
-        parts.append(_box(0.14, 0.022, 0.02, 0.14 * math.cos(a), 0.14 * math.sin(a), 0.06,
+        parts.append(_box(0.14, 0.022, 0.025, 0.14 * math.cos(a), 0.14 * math.sin(a), 0.045,
                           BLACK_CHAIR, yaw=a))
-        parts.append(_cyl(0.03, 0.02, 0.27 * math.cos(a), 0.27 * math.sin(a), 0.02,
-                          (0.1, 0.1, 0.1)))
     parts += [
         _box(0.24, 0.24, 0.045, 0, 0, 0.45, BLACK_CHAIR),
         _box(0.035, 0.22, 0.25, -0.235, 0, 0.82, BLACK_CHAIR),
         _box(0.02, 0.04, 0.12, -0.23, 0, 0.5, BLACK_CHAIR),
     ]
     for s in (-1, 1):
-        parts += [_box(0.13, 0.025, 0.015, -0.02, s * 0.24, 0.66, BLACK_CHAIR),
-                  _box(0.015, 0.015, 0.08, -0.05, s * 0.24, 0.57, BLACK_CHAIR)]
+        parts.append(_box(0.13, 0.025, 0.06, -0.02, s * 0.24, 0.6, BLACK_CHAIR))
     return parts
 
 
@@ -142,7 +137,7 @@ def dining_chair_parts() -> list[Part]:
 def stool_parts(color: str) -> list[Part]:
     rgb = COLORS[color]
     legs = tuple(0.7 * c for c in rgb) if color != "black" else (0.12, 0.12, 0.12)
-    parts = [_cyl(0.17, 0.03, 0, 0, 0.44, rgb), _cyl(0.11, 0.01, 0, 0, 0.2, legs)]
+    parts = [_cyl(0.17, 0.03, 0, 0, 0.44, rgb)]
     for k in range(4):
         a = math.pi / 4 + k * math.pi / 2
         parts.append(_cyl(0.015, 0.205, 0.12 * math.cos(a), 0.12 * math.sin(a), 0.205, legs))
@@ -166,7 +161,8 @@ def whiteboard_parts() -> list[Part]:
 
 
 def shelf_parts() -> list[Part]:
-    """Bookshelf against a wall (local +x into the room), coloured books on four shelves."""
+    """Bookshelf against a wall (local +x into the room): rows of books on four shelves, each
+    row a few coloured blocks (few geoms, same look at 240 × 320)."""
     rng = np.random.default_rng(3)
     wood = (0.7, 0.58, 0.42)
     parts = [_box(0.18, 0.6, 0.9, 0, 0, 0.9, wood)]
@@ -174,13 +170,13 @@ def shelf_parts() -> list[Part]:
                (0.9, 0.9, 0.85), (0.3, 0.3, 0.32)]
     for level in range(4):
         z0 = 0.08 + level * 0.44
-        y = -0.55
-        while y < 0.5:
-            w = float(rng.uniform(0.02, 0.05))
+        widths = rng.uniform(0.5, 1.5, size=4)
+        edges = -0.55 + 1.1 * np.concatenate([[0.0], np.cumsum(widths) / widths.sum()])
+        for a, b in zip(edges[:-1], edges[1:], strict=True):
             h = float(rng.uniform(0.12, 0.17))
             rgb = palette[int(rng.integers(len(palette)))]
-            parts.append(_box(0.02, w, h, 0.18, y + w, z0 + h, rgb, collide=False))
-            y += 2 * w + 0.004
+            parts.append(_box(0.02, (b - a) / 2 - 0.005, h, 0.18, (a + b) / 2, z0 + h, rgb,
+                              collide=False))
     return parts
 
 
@@ -260,7 +256,7 @@ def _walls(world: ET.Element) -> None:
 
 
 def _lights(world: ET.Element) -> None:
-    for i, (x, y) in enumerate([(1.2, 1.6), (3.5, 1.6), (1.2, 4.7), (3.5, 4.7)]):
+    for i, (x, y) in enumerate([(1.6, 1.6), (3.1, 4.7)]):
         ET.SubElement(world, "light", name=f"ceiling_{i}", type="spot", pos=_f(x, y, ROOM_H - 0.05),
                       dir="0 0 -1", cutoff="75", exponent="1", castshadow="false",
                       diffuse="0.32 0.32 0.3", specular="0 0 0", attenuation="1 0.05 0")
@@ -291,7 +287,9 @@ def build_xml(items: list[Item]) -> str:
     ET.SubElement(root, "compiler", angle="radian")
     ET.SubElement(root, "option", timestep="0.01")
     visual = ET.SubElement(root, "visual")
-    ET.SubElement(visual, "quality", shadowsize="0", offsamples="0")
+    # Coarse cylinder tessellation: invisible at 240 × 320, and every triangle costs on llvmpipe.
+    ET.SubElement(visual, "quality", shadowsize="0", offsamples="0", numslices="12",
+                  numstacks="2")
     ET.SubElement(visual, "headlight", ambient="0.38 0.38 0.38", diffuse="0.22 0.22 0.22",
                   specular="0 0 0")
     ET.SubElement(visual, "map", znear="0.01", zfar="30")

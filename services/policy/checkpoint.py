@@ -81,7 +81,8 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         d = self.decay()
-        for e, p in zip(self.model.state_dict().values(), model.state_dict().values()):
+        for e, p in zip(self.model.state_dict().values(), model.state_dict().values(),
+                        strict=True):
             if e.dtype.is_floating_point:
                 e.mul_(d).add_(p.detach(), alpha=1 - d)
             else:

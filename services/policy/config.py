@@ -1,8 +1,9 @@
 """Typed configs of the policy models and their trainer (paper Sections III-C, IV-F; DESIGN §6).
 
-Defaults are the paper's values where the paper states them; where it is silent, the Diffusion Policy
-(Chi et al., 2023) defaults the paper builds on (UNet widths, kernel size, noise schedule, EMA,
-optimizer). Configs are flat so that :func:`aifnav.presets.apply_preset` overlays them field by field.
+Defaults are the paper's values where the paper states them; where it is silent, the Diffusion
+Policy (Chi et al., 2023) defaults the paper builds on (UNet widths, kernel size, noise schedule,
+EMA, optimizer). Configs are flat so that :func:`aifnav.presets.apply_preset` overlays them field
+by field.
 
 The ``cpu`` overlays (measured on this 2-core machine, one thread per model; costs from
 ``benchmarks/propose.py`` and the training logs):

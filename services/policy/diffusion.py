@@ -24,8 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.policy.actions import (ActionNormalizer, check_past, clip_velocity,
-                                     prepare_images)
+from services.policy.actions import ActionNormalizer, check_past, clip_velocity, prepare_images
 from services.policy.config import DiffusionConfig
 from services.policy.ddim import NoiseSchedule
 from services.policy.obs_encoder import ObsEncoder

@@ -13,8 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.policy.actions import (ActionNormalizer, check_past, clip_velocity,
-                                     prepare_images)
+from services.policy.actions import ActionNormalizer, check_past, clip_velocity, prepare_images
 from services.policy.config import GSPConfig
 from services.policy.diffusion import make_generator
 from services.policy.obs_encoder import ObsEncoder
@@ -30,7 +29,7 @@ class GaussianSamplingPolicy(nn.Module):
         self.encoder = ObsEncoder(cfg)
         dims = [cfg.cond_dim + 2 * cfg.past_steps, *cfg.hidden]
         layers: list[nn.Module] = []
-        for a, b in zip(dims[:-1], dims[1:]):
+        for a, b in zip(dims[:-1], dims[1:], strict=True):
             layers += [nn.Linear(a, b), nn.Mish()]
         layers.append(nn.Linear(dims[-1], 2 * cfg.future_steps * 2))
         self.mlp = nn.Sequential(*layers)

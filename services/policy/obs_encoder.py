@@ -1,9 +1,9 @@
 """Observation encoder of the policy: CNN + spatial softmax → keypoints (Section IV-F).
 
-CNN with channels (8, 16, 32), kernels 3, strides (2, 2, 1), paddings 1, then a 1×1 convolution to
-32 feature maps whose spatial softmax gives the expected (x, y) of each map: 32 keypoints, 64 numbers
-an image. The two latest images o_{t-1}, o_t (eq. seq) share the encoder; their keypoints are
-concatenated into the condition of the diffusion model (or the GSP's MLP).
+CNN with channels (8, 16, 32), kernels 3, strides (2, 2, 1), paddings 1, then a 1×1 convolution
+to 32 feature maps whose spatial softmax gives the expected (x, y) of each map: 32 keypoints,
+64 numbers an image. The two latest images o_{t-1}, o_t (eq. seq) share the encoder; their
+keypoints are concatenated into the condition of the diffusion model (or the GSP's MLP).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ class ObsEncoder(nn.Module):
         layers: list[nn.Module] = []
         c_in = 3
         for c, k, s, p in zip(cfg.enc_channels, cfg.enc_kernels, cfg.enc_strides,
-                              cfg.enc_paddings):
+                              cfg.enc_paddings, strict=True):
             layers += [nn.Conv2d(c_in, c, k, s, p), nn.ReLU()]
             c_in = c
         self.cnn = nn.Sequential(*layers)

@@ -1,8 +1,9 @@
 """``aifnav serve policy``: the candidate-proposal queryable (DESIGN §1, §3).
 
-Declares ``aif/<robot>/policy/propose``: a ProposeRequest (two images, two past actions, n, how many
-candidates, seed) is answered with a ProposeReply (candidates (C, 2 + T_F, 2), policy kind, infer_ms);
-anything invalid is answered with ``reply_err`` naming the field, and the service keeps serving.
+Declares ``aif/<robot>/policy/propose``: a ProposeRequest (two images, two past actions, n, how
+many candidates, seed) is answered with a ProposeReply (candidates (C, 2 + T_F, 2), policy kind,
+infer_ms); anything invalid is answered with ``reply_err`` naming the field, and the service keeps
+serving.
 Presence: the liveliness token ``aif/<robot>/alive/policy/<kind>``.
 
 Queries are queued by the zenoh callback and answered on the serving thread, so a slow model never

@@ -245,7 +245,7 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
                 opt.step()
                 ema.update(model)
                 step += 1
-                losses.append(float(loss))
+                losses.append(float(loss.detach()))
                 fh.write(f"{step},{epoch + 1},train,{losses[-1]:.6f}\n")
                 bar.set_postfix(loss=f"{losses[-1]:.4f}")
         train_loss = float(np.mean(losses))

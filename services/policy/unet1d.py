@@ -62,7 +62,7 @@ class ConditionalUnet1D(nn.Module):
             nn.Mish(), nn.Linear(4 * step_embed_dim, step_embed_dim))
         cond = step_embed_dim + global_cond_dim
         dims = [action_dim, *down_dims]
-        in_out = list(zip(dims[:-1], dims[1:]))
+        in_out = list(zip(dims[:-1], dims[1:], strict=True))
         self.down = nn.ModuleList()
         for i, (ci, co) in enumerate(in_out):
             last = i == len(in_out) - 1

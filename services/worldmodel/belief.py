@@ -7,7 +7,7 @@ the batch first; a one-level RSSM leaves the higher-level fields zero-width ``(B
 Categorical latents (DreamerV2/V3 tricks, used by every model here):
 
 - *straight-through sampling* — the forward value is a one-hot sample, the gradient that of the
-  class probabilities (``one_hot + probs - probs.detach()``), so the sampler is differentiable;
+  class probabilities (``one_hot + (probs - probs.detach())``, exactly one-hot forward), so the sampler is differentiable;
 - *1 % uniform mix* (``unimix``) — probs = 0.99 softmax + 0.01 uniform; keeps every class
   possible, so KL terms stay finite and the epistemic KL of imagination cannot blow up on a class
   the prior has driven to zero;
@@ -86,13 +86,13 @@ def sample_st(probs: torch.Tensor, noise: torch.Tensor | None = None,
     cdf = probs.detach().cumsum(-1)
     idx = (cdf < noise.unsqueeze(-1)).sum(-1).clamp_max(probs.shape[-1] - 1)
     hot = F.one_hot(idx, probs.shape[-1]).to(probs.dtype)
-    return (hot + probs - probs.detach()).flatten(-2)
+    return (hot + (probs - probs.detach())).flatten(-2)  # exactly one-hot forward
 
 
 def mode_st(probs: torch.Tensor) -> torch.Tensor:
     """The most likely class per variable as a flattened one-hot (deterministic decoding)."""
     hot = F.one_hot(probs.argmax(-1), probs.shape[-1]).to(probs.dtype)
-    return (hot + probs - probs.detach()).flatten(-2)
+    return (hot + (probs - probs.detach())).flatten(-2)  # exactly one-hot forward
 
 
 def kl_categorical(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:

@@ -142,7 +142,8 @@ class MTRSSM(nn.Module):
         return imagine_step(self, belief, action_prev, generator)
 
     # ------------------------------------------------------------------ L_WM
-    def loss(self, images: torch.Tensor, actions_prev: torch.Tensor, belief: Belief
+    def loss(self, images: torch.Tensor, actions_prev: torch.Tensor, belief: Belief,
+             generator: torch.Generator | None = None
              ) -> tuple[torch.Tensor, dict[str, float], Belief]:
         """L_WM over a (B, T, 3, H, W) chunk with actions a_{t-1} (B, T, 2), from ``belief``.
 
@@ -154,7 +155,7 @@ class MTRSSM(nn.Module):
         embeds = self.encoder(images.flatten(0, 1)).view(b, t, -1)
         beliefs, kls_l, kls_h, kl_raw_l, kl_raw_h, dl_err = [], [], [], [], [], []
         for k in range(t):
-            belief, st = self.observe(belief, actions_prev[:, k], embeds[:, k])
+            belief, st = self.observe(belief, actions_prev[:, k], embeds[:, k], generator)
             beliefs.append(belief)
             kls_l.append(kl_loss(st["post_l"], st["prior_l"], c.kl_balance, c.free_nats))
             kls_h.append(kl_loss(st["post_h"], st["prior_h"], c.kl_balance, c.free_nats))

@@ -48,7 +48,8 @@ class WorldModel(Protocol):
     def imagine(self, belief: Belief, action_prev: torch.Tensor,
                 generator: torch.Generator | None = None) -> Belief: ...
 
-    def loss(self, images: torch.Tensor, actions_prev: torch.Tensor, belief: Belief
+    def loss(self, images: torch.Tensor, actions_prev: torch.Tensor, belief: Belief,
+             generator: torch.Generator | None = None
              ) -> tuple[torch.Tensor, dict[str, float], Belief]: ...
 
 

@@ -95,7 +95,8 @@ class RSSM(nn.Module):
                 generator: torch.Generator | None = None) -> Belief:
         return imagine_step(self, belief, action_prev, generator)
 
-    def loss(self, images: torch.Tensor, actions_prev: torch.Tensor, belief: Belief
+    def loss(self, images: torch.Tensor, actions_prev: torch.Tensor, belief: Belief,
+             generator: torch.Generator | None = None
              ) -> tuple[torch.Tensor, dict[str, float], Belief]:
         """β KL + image term over a (B, T, 3, H, W) chunk; same conventions as MTRSSM.loss."""
         c = self.cfg
@@ -103,7 +104,7 @@ class RSSM(nn.Module):
         embeds = self.encoder(images.flatten(0, 1)).view(b, t, -1)
         beliefs, kls, raw = [], [], []
         for k in range(t):
-            belief, st = self.observe(belief, actions_prev[:, k], embeds[:, k])
+            belief, st = self.observe(belief, actions_prev[:, k], embeds[:, k], generator)
             beliefs.append(belief)
             kls.append(kl_loss(st["post_l"], st["prior_l"], c.kl_balance, c.free_nats))
             raw.append(st["kl_l"].detach())

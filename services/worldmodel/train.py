@@ -181,12 +181,14 @@ def run(args: argparse.Namespace) -> int:
         images, acts = load_batch(frames, actions, [windows.sample(int(i), rng) for i in idx])
         images, acts = images.to(args.device), acts.to(args.device)
         belief = model.initial(tcfg.batch_size)
+        # latent sampling noise seeded per sub-window too, so a resumed run is the same run
+        gen = torch.Generator(device=args.device).manual_seed(tcfg.seed * 1_000_003 + iteration)
         for c in range(chunks):
             if step >= tcfg.updates:
                 break
             t0 = time.perf_counter()
             sl = slice(c * tcfg.tbptt, (c + 1) * tcfg.tbptt)
-            loss, metrics, belief = model.loss(images[:, sl], acts[:, sl], belief)
+            loss, metrics, belief = model.loss(images[:, sl], acts[:, sl], belief, gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
@@ -203,9 +205,6 @@ def run(args: argparse.Namespace) -> int:
             save(_val_loss(model, frames, actions, val_span, tcfg, args.device))
             last_ckpt = step
     bar.close()
-    if not rows or rows[-1].get("val_loss", "") == "":
-        if rows:
-            save(_val_loss(model, frames, actions, val_span, tcfg, args.device))
     log.info("done: %d updates, %.0f s of training", step, seconds)
     return 0
 
@@ -224,11 +223,13 @@ def _val_loss(model, frames, actions, spans, tcfg, device) -> float:
     model.eval()
     images, acts = load_batch(frames, actions, spans)
     total, n = 0.0, 0
+    gen = torch.Generator(device=device).manual_seed(tcfg.seed)
     with torch.no_grad():
         belief = model.initial(len(spans))
         for c in range(0, images.shape[1], tcfg.tbptt):
             sl = slice(c, c + tcfg.tbptt)
-            loss, _, belief = model.loss(images[:, sl].to(device), acts[:, sl].to(device), belief)
+            loss, _, belief = model.loss(images[:, sl].to(device), acts[:, sl].to(device), belief,
+                                         gen)
             total, n = total + float(loss), n + 1
     model.train()
     return total / max(n, 1)

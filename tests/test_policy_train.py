@@ -1,0 +1,83 @@
+"""Policy training on a tiny dataset: sample alignment, checkpoints, resume, loading."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+from policy_util import images, make_dataset
+
+from services.policy import checkpoint
+from services.policy.train import PolicySamples, sample_indices, train
+
+
+def test_sample_indices_alignment():
+    frames, acts = sample_indices(ep_start=100, t=150, past=2, future=4)
+    np.testing.assert_array_equal(frames, [149, 150])  # o_{t-1}, o_t
+    np.testing.assert_array_equal(acts, [148, 149, 150, 151, 152, 153])  # a_{t-2} … a_{t+3}
+    frames, acts = sample_indices(ep_start=100, t=100, past=2, future=2)
+    np.testing.assert_array_equal(frames, [100, 100])  # before the episode: o_t repeated
+    np.testing.assert_array_equal(acts, [-1, -1, 100, 101])  # … and standing still
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "room"
+    make_dataset(root)
+    return root
+
+
+def test_samples_stay_in_episode(tiny_data):
+    from aifnav.data.dataset import Dataset
+    from services.policy.config import model_config
+
+    ds = Dataset.open(tiny_data)
+    s = PolicySamples(ds, [1], model_config("diffusion", "tiny"))
+    imgs, acts = s.batch(np.arange(len(s)), np.random.default_rng(0))
+    assert imgs.shape == (len(s), 2, 120, 160, 3) and imgs.dtype == np.uint8
+    assert acts.shape == (len(s), 66, 2)
+    lo, hi = ds.episodes[1]
+    assert (s.view.starts >= lo).all() and (s.view.starts + 128 <= hi).all()
+
+
+@pytest.mark.parametrize("kind", ["diffusion", "gsp"])
+def test_train_checkpoint_resume_load(tiny_data, tmp_path, kind):
+    torch.set_num_threads(1)
+    out = tmp_path / kind
+    r1 = train(kind, tiny_data, out, preset="tiny", epochs=1, progress=False)
+    meta = checkpoint.read_meta(out)
+    assert meta["kind"] == kind and meta["step"] == r1["step"] > 0 and meta["epoch"] == 1
+    assert np.isfinite(r1["val_loss"])
+    for f in ("model.safetensors", "ema.safetensors", "optimizer.safetensors", "loss.csv",
+              "loss.png"):
+        assert (out / f).is_file(), f
+    # normaliser from the data: v in [0.05, 0.25], w in [-0.8, 0.8]
+    assert 0.04 < meta["normalizer"]["min"][0] < meta["normalizer"]["max"][0] < 0.26
+
+    policy = checkpoint.load_policy(out)
+    cand = policy.propose(images(0), np.zeros((2, 2)), 4, seed=0)
+    assert cand.shape == (4, 66, 2)
+    raw = checkpoint.load_policy(out, which="model")
+    ema_w, raw_w = policy.state_dict(), raw.state_dict()
+    assert torch.equal(ema_w["normalizer.a_min"], raw_w["normalizer.a_min"])
+
+    r2 = train(kind, tiny_data, out, preset="tiny", resume=True, epochs=2, progress=False)
+    assert r2["step"] == 2 * r1["step"] and checkpoint.read_meta(out)["epoch"] == 2
+    rows = list(csv.DictReader((out / "loss.csv").open()))
+    assert [int(r["step"]) for r in rows if r["split"] == "train"] == list(
+        range(1, r2["step"] + 1))
+    assert sum(r["split"] == "val" for r in rows) == 2
+
+
+def test_interrupted_save_is_detected(tiny_data, tmp_path):
+    out = tmp_path / "d"
+    train("gsp", tiny_data, out, preset="tiny", epochs=1, progress=False)
+    import json
+
+    meta = json.loads((out / "config.json").read_text())
+    meta["step"] += 1  # as if config.json were newer than the weights
+    (out / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="interrupted"):
+        checkpoint.load_policy(out)
