@@ -18,12 +18,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def make_dataset(root, episodes: int = 2, steps: int = 200, seed: int = 0):
+def make_dataset(root, episodes: int = 2, steps: int = 200, seed: int = 0,
+                 has_pose_gt: bool = True):
     """A small dataset whose images tell the action: brightness ~ v, a bar's position ~ w."""
     from aifnav.data.dataset import Dataset, DatasetWriter
 
     rng = np.random.default_rng(seed)
-    with DatasetWriter(root, sizes=[(120, 160)], has_pose_gt=True) as w:
+    with DatasetWriter(root, sizes=[(120, 160)], has_pose_gt=has_pose_gt) as w:
         for _ in range(episodes):
             w.begin_episode()
             pose = np.zeros(3)

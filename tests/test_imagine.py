@@ -6,13 +6,12 @@ from __future__ import annotations
 import pytest
 import torch
 
+from aifnav.presets import apply_preset
 from services.worldmodel.belief import kl_categorical, sample_st
-from services.worldmodel.config import FeatureConfig, world_model_config
+from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
 from services.worldmodel.feature import FeatureEncoder, feature_mse
 from services.worldmodel.imagine import draw_noise, efe_terms
 from services.worldmodel.registry import build_world_model
-from aifnav.presets import apply_preset
-from services.worldmodel.config import FEATURE_PRESETS
 
 
 def setup(kind: str):
@@ -40,7 +39,8 @@ def loop_reference(model, feat, belief, cands, goal, M, N, noise):
             for j in range(N):
                 b = belief
                 for t in range(steps):
-                    pred, prior, _ = model.predict(b, cands[i:i + 1, t], noise_h=noise.h[t, m][None])
+                    pred, prior, _ = model.predict(b, cands[i:i + 1, t],
+                                                   noise_h=noise.h[t, m][None])
                     s_hat = sample_st(prior, noise.prior[t, m, j][None])
                     o = model.decode(pred._replace(s_l=s_hat)).clamp(0, 1)
                     post = model.posterior(pred, model.encode(o))

@@ -23,7 +23,6 @@ def tiny(kind: str, seed: int = 0):
 def batch(b: int = 2, t: int = 6, seed: int = 1):
     """Structured synthetic views (uniform noise could not be learned beyond its mean)."""
     import numpy as np
-
     from worldmodel_util import view
 
     rng = np.random.default_rng(seed)
@@ -186,8 +185,9 @@ def _train_args(data, out, kind="mtrssm", resume=False, updates=None):
 
 
 def test_train_cli_writes_checkpoint_curves_and_resumes(tmp_path):
-    from services.worldmodel import train
     from worldmodel_util import make_dataset
+
+    from services.worldmodel import train
 
     data = make_dataset(tmp_path / "data")
     out = tmp_path / "mt"
@@ -206,8 +206,9 @@ def test_train_cli_writes_checkpoint_curves_and_resumes(tmp_path):
 
 
 def test_resume_equals_uninterrupted(tmp_path):
-    from services.worldmodel import train
     from worldmodel_util import make_dataset
+
+    from services.worldmodel import train
 
     data = make_dataset(tmp_path / "data")
     train.run(_train_args(data, tmp_path / "a", kind="rssm", updates=4))

@@ -39,8 +39,9 @@ def test_spearman():
 
 
 def test_train_feature_cli_tiny(tmp_path):
-    from services.worldmodel import train_feature
     from worldmodel_util import make_dataset
+
+    from services.worldmodel import train_feature
 
     data = make_dataset(tmp_path / "data")
     out = tmp_path / "f"
@@ -58,14 +59,13 @@ def test_train_feature_cli_tiny(tmp_path):
     assert checkpoint.read_info(out)["step"] == 6
 
 
-def test_pairs_stay_inside_one_episode():
+def test_pairs_stay_inside_one_episode(tmp_path):
+    from worldmodel_util import make_dataset
+
     from aifnav.data.dataset import Dataset
     from services.worldmodel.train_feature import sample_pairs
-    from worldmodel_util import make_dataset
-    import tempfile, pathlib  # noqa: E401
 
-    with tempfile.TemporaryDirectory() as d:
-        ds = Dataset.open(make_dataset(pathlib.Path(d) / "x", episodes=3, steps=30))
-        a, b = sample_pairs(ds, [0, 1, 2], 2000, 10, np.random.default_rng(0))
-        ep = lambda i: np.searchsorted(ds.episodes[:, 1], i, side="right")  # noqa: E731
-        assert np.all(ep(a) == ep(b)) and np.all(a != b) and np.all(np.abs(a - b) <= 10)
+    ds = Dataset.open(make_dataset(tmp_path / "x", episodes=3, steps=30))
+    a, b = sample_pairs(ds, [0, 1, 2], 2000, 10, np.random.default_rng(0))
+    ep = lambda i: np.searchsorted(ds.episodes[:, 1], i, side="right")  # noqa: E731
+    assert np.all(ep(a) == ep(b)) and np.all(a != b) and np.all(np.abs(a - b) <= 10)

@@ -23,14 +23,16 @@ def view(x: float, y: float, yaw: float, rng: np.random.Generator) -> np.ndarray
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
-def make_dataset(root: Path, episodes: int = 3, steps: int = 48, seed: int = 0) -> Path:
+def make_dataset(root: Path, episodes: int = 3, steps: int = 48, seed: int = 0,
+                 circle: bool = False) -> Path:
+    """``circle``: constant (v, w) = (0.2, 0.5), a closed loop every ~63 steps."""
     rng = np.random.default_rng(seed)
     with DatasetWriter(root, sizes=[(60, 80)], has_pose_gt=True) as w:
         for _ in range(episodes):
             w.begin_episode()
             x, y, yaw = rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-np.pi, np.pi)
             for _ in range(steps):
-                a = (rng.uniform(0, 0.3), rng.uniform(-1, 1))
+                a = (0.2, 0.5) if circle else (rng.uniform(0, 0.3), rng.uniform(-1, 1))
                 w.add(view(x, y, yaw, rng), a, (x, y, yaw), False, (x, y, yaw))
                 yaw += 0.2 * a[1]
                 x += 0.2 * a[0] * np.cos(yaw)

@@ -1,10 +1,10 @@
 """TurtleBot 4 in the twin: unicycle kinematics, footprint contact queries, wheel odometry.
 
-Kinematics (integrated in ``n`` Euler substeps of ``h = dt / n``)::
+Kinematics (unicycle, integrated exactly along the arc in ``n`` substeps of ``h = dt / n``)::
 
-    x   += v cos(yaw) h
-    y   += v sin(yaw) h
-    yaw += w h
+    x   += v cos(yaw) dt      (as dt → 0; each substep follows the exact arc)
+    y   += v sin(yaw) dt
+    yaw += w dt
 
 Contacts come from MuJoCo itself: the robot sits on slide-x / slide-y / hinge-yaw joints, a
 query writes ``qpos``, runs ``mj_kinematics`` + ``mj_collision`` and reads ``data.contact`` (all
@@ -30,10 +30,15 @@ def unicycle_substeps(pose: Pose, v: float, w: float, dt: float, n: int) -> list
     """The ``n`` poses after each substep (Euler, as the module docstring)."""
     x, y, yaw = pose
     h = dt / n
+    # Exact arc per substep: the chord of length 2 v/w sin(w h / 2) at heading yaw + w h / 2, so
+    # the pose matches closed-form unicycle motion whatever the substep (Euler would drift off
+    # the arc by ~v w h per step); substeps exist only to find where a contact starts.
+    half = 0.5 * w * h
+    chord = v * h * (math.sin(half) / half if abs(half) > 1e-9 else 1.0)
     out = []
     for _ in range(n):
-        x += v * math.cos(yaw) * h
-        y += v * math.sin(yaw) * h
+        x += chord * math.cos(yaw + half)
+        y += chord * math.sin(yaw + half)
         yaw += w * h
         out.append((x, y, yaw))
     return out

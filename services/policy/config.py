@@ -188,7 +188,7 @@ MODEL_PRESETS: dict[str, dict[str, dict]] = {
 
 TRAIN_PRESETS: dict[str, dict[str, dict]] = {
     "diffusion": {
-        "cpu": {"batch_size": 64, "epochs": 150, "lr": 1e-3, "warmup_steps": 100,
+        "cpu": {"batch_size": 64, "epochs": 200, "lr": 1e-3, "warmup_steps": 100,
                 "noise_draws": 4, "max_minutes": 15.0},
         "tiny": {"batch_size": 4, "epochs": 2, "lr": 1e-3, "warmup_steps": 0,
                  "ckpt_every": 1},

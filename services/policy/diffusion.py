@@ -20,6 +20,8 @@ candidates of one call in one batched forward pass per step, EMA weights (see ch
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import torch
 from torch import nn
@@ -32,8 +34,9 @@ from services.policy.unet1d import ConditionalUnet1D
 
 
 def make_generator(seed: int | None) -> torch.Generator:
+    """A CPU generator: seeded, or from OS entropy (never touching torch's global RNG)."""
     gen = torch.Generator()
-    gen.manual_seed(int(seed) if seed is not None else int(torch.seed()))
+    gen.manual_seed(int(seed) if seed is not None else int.from_bytes(os.urandom(8), "little"))
     return gen
 
 

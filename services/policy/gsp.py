@@ -9,6 +9,8 @@ past actions (normalised), the same information the diffusion policy is conditio
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import nn
@@ -33,6 +35,11 @@ class GaussianSamplingPolicy(nn.Module):
             layers += [nn.Linear(a, b), nn.Mish()]
         layers.append(nn.Linear(dims[-1], 2 * cfg.future_steps * 2))
         self.mlp = nn.Sequential(*layers)
+        # Start at unit variance (log σ² = 0), the scale of normalised actions, not at the
+        # bounds' midpoint: a tiny initial variance makes the first NLL steps explode.
+        with torch.no_grad():
+            frac = (0.0 - cfg.min_logvar) / (cfg.max_logvar - cfg.min_logvar)
+            self.mlp[-1].bias[cfg.future_steps * 2:] = math.log(frac / (1 - frac))
         self.normalizer = ActionNormalizer()
 
     def forward(self, images: torch.Tensor, past: torch.Tensor):

@@ -224,15 +224,14 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
                                "data": str(data)})
         plot_losses(csv_path, png_path, f"{kind} ({preset})")
 
+    bar = tqdm(total=total, initial=step, desc=f"train {kind}", unit="step",
+               disable=not progress, mininterval=1.0 if sys.stderr.isatty() else 60.0)
     for epoch in range(epoch0, tcfg.epochs):
         model.train()
         order = rng.permutation(len(train_s))
-        bar = tqdm(range(steps_per_epoch), desc=f"{kind} epoch {epoch + 1}/{tcfg.epochs}",
-                   disable=not progress, mininterval=1.0 if sys.stderr.isatty() else 30.0,
-                   leave=False)
         losses = []
         with csv_path.open("a") as fh:
-            for b in bar:
+            for b in range(steps_per_epoch):
                 imgs, acts = train_s.batch(order[b * tcfg.batch_size:(b + 1) * tcfg.batch_size],
                                            rng)
                 for g in opt.param_groups:
@@ -247,7 +246,8 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
                 step += 1
                 losses.append(float(loss.detach()))
                 fh.write(f"{step},{epoch + 1},train,{losses[-1]:.6f}\n")
-                bar.set_postfix(loss=f"{losses[-1]:.4f}")
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, loss=f"{losses[-1]:.4f}", refresh=False)
         train_loss = float(np.mean(losses))
         timed_out = tcfg.max_minutes > 0 and time.time() - t_start > 60 * tcfg.max_minutes
         last = epoch + 1 == tcfg.epochs or timed_out
@@ -266,6 +266,7 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
     else:
         if epoch0 >= tcfg.epochs:
             log.info("nothing to do: checkpoint already at epoch %d of %d", epoch0, tcfg.epochs)
+    bar.close()
     return {"step": step, "epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss}
 
 
@@ -273,7 +274,10 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(max(1, args.threads))
-    result = train(args.kind, args.data, args.out, args.preset, args.resume, args.epochs,
-                   args.max_minutes, args.device)
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    with logging_redirect_tqdm():  # log lines above the progress bar, not glued to it
+        result = train(args.kind, args.data, args.out, args.preset, args.resume, args.epochs,
+                       args.max_minutes, args.device)
     log.info("done: %s", result)
     return 0

@@ -1,8 +1,14 @@
-"""The ``sim`` backend: the MuJoCo room standing in for the TurtleBot 4 (DESIGN §4–5)."""
+"""The ``sim`` backend: the MuJoCo room standing in for the TurtleBot 4 (DESIGN §4–5).
+
+An EGL context belongs to the thread that made it current, and the bridge calls in from Zenoh
+callback threads and its own loops; so one worker thread owns the room (and its renderer) and
+every call runs there.
+"""
 
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 from aifnav import presets
 from services.robot_bridge.frame import Frame
@@ -16,39 +22,63 @@ class SimBackend:
     def __init__(self, variant: str = "main", seed: int = 0,
                  camera_hw: tuple[int, int] = presets.CAMERA_HW,
                  start: tuple[float, float, float] | None = None) -> None:
-        from aifnav.sim.patterns import PATTERNS
-        from aifnav.sim.room import Room
-
-        self._room_cls = Room
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mujoco")
         self.seed = seed
         self.camera_hw = camera_hw
         self.variant = variant
-        self.room = Room(variant=variant, camera_hw=camera_hw, seed=seed)
-        p = PATTERNS[1] if start is None else None
-        self.room.reset(start if start is not None else (p.x, p.y, p.yaw))
+        self.room = self._call(self._make_room, variant)
+        if start is None:
+            from aifnav.sim.patterns import PATTERNS
 
-    def reset(self, pose: tuple[float, float, float], variant: str | None = None) -> Frame:
-        """Teleport (rebuilding the room if the obstacle variant changes); raises ValueError."""
+            p = PATTERNS[1]
+            start = (p.x, p.y, p.yaw)
+        self._call(self.room.reset, start)
+
+    def _call(self, fn, *args):
+        return self._worker.submit(fn, *args).result()
+
+    def _make_room(self, variant: str):
+        from aifnav.sim.room import Room
+
+        return Room(variant=variant, camera_hw=self.camera_hw, seed=self.seed)
+
+    def _reset(self, pose, variant):
         if variant is not None and variant != self.variant:
-            room = self._room_cls(variant=variant, camera_hw=self.camera_hw, seed=self.seed)
-            room.reset(pose)  # validate before swapping, so a bad pose keeps the old room
+            room = self._make_room(variant)
+            try:
+                room.reset(pose)  # validate before swapping, so a bad pose keeps the old room
+            except ValueError:
+                room.close()
+                raise
             self.room.close()
             self.room, self.variant = room, variant
         else:
             self.room.reset(pose)
-        return self.frame(collision=False)
+        return self._frame(False)
 
-    def step(self, v: float, w: float, dt: float) -> Frame:
-        onsets = self.room.step(v, w, dt)
-        return self.frame(collision=onsets > 0)
-
-    def frame(self, collision: bool) -> Frame:
+    def _frame(self, collision: bool) -> Frame:
         return Frame(self.room.render(), tuple(self.room.odom), collision,
                      tuple(self.room.pose), time.time())
+
+    def _step(self, v, w, dt) -> Frame:
+        return self._frame(self.room.step(v, w, dt) > 0)
+
+    def reset(self, pose: tuple[float, float, float], variant: str | None = None) -> Frame:
+        """Teleport (rebuilding the room if the obstacle variant changes); raises ValueError."""
+        return self._call(self._reset, pose, variant)
+
+    def step(self, v: float, w: float, dt: float) -> Frame:
+        return self._call(self._step, v, w, dt)
+
+    def frame(self, collision: bool) -> Frame:
+        return self._call(self._frame, collision)
 
     @property
     def collisions(self) -> int:
         return int(self.room.collisions)
 
     def close(self) -> None:
-        self.room.close()
+        if self.room is not None:
+            self._call(self.room.close)
+            self.room = None
+        self._worker.shutdown()

@@ -7,7 +7,8 @@ the batch first; a one-level RSSM leaves the higher-level fields zero-width ``(B
 Categorical latents (DreamerV2/V3 tricks, used by every model here):
 
 - *straight-through sampling* — the forward value is a one-hot sample, the gradient that of the
-  class probabilities (``one_hot + (probs - probs.detach())``, exactly one-hot forward), so the sampler is differentiable;
+  class probabilities (``one_hot + (probs - probs.detach())``, exactly one-hot forward), so the
+  sampler is differentiable;
 - *1 % uniform mix* (``unimix``) — probs = 0.99 softmax + 0.01 uniform; keeps every class
   possible, so KL terms stay finite and the epistemic KL of imagination cannot blow up on a class
   the prior has driven to zero;

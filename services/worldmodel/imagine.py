@@ -19,8 +19,8 @@ batch is literally M higher samples × N lower samples each; later they stay cou
 common noise while their states diverge. The lower-level uniforms are indexed (τ, m, j). All noise
 is common across candidates (common random numbers): candidates are compared under identical
 sampling noise, so differences in G come from the actions, not from luck (two equal candidates get
-equal EFE). Sampling is by inverse CDF from these uniforms (``belief.sample_st``), which is what lets
-a per-candidate, per-sample loop reproduce the batch exactly (tests/test_imagine.py).
+equal EFE). Sampling is by inverse CDF from these uniforms (``belief.sample_st``), which is what
+lets a per-candidate, per-sample loop reproduce the batch exactly (tests/test_imagine.py).
 
 For a one-level RSSM, steps (1)–(2) do not exist; the higher noise is zero-width and ignored.
 The imagined image is clamped to [0, 1] before it is re-encoded and fed to f, as a real camera
@@ -65,8 +65,9 @@ def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
               ) -> tuple[torch.Tensor, torch.Tensor]:
     """Epistemic and extrinsic terms of eq. EFE_sample, averaged over the M × N samples.
 
-    belief: batch 1, the posterior after o_t; candidates (n, T_F, 2) future actions, candidates[:, k]
-    = a_{t+k}, which leads to imagined step k + 1 (o_{t+k+1}); goal_feature (D,) = f(o_g).
+    belief: batch 1, the posterior after o_t; candidates (n, T_F, 2) future actions,
+    candidates[:, k] = a_{t+k}, which leads to imagined step k + 1 (o_{t+k+1});
+    goal_feature (D,) = f(o_g).
     Returns (epistemic (n, T_F), extrinsic (n, T_F)).
     """
     if belief.batch != 1:

@@ -168,7 +168,8 @@ class MTRSSM(nn.Module):
         total = rec + c.beta * (kl_l + kl_h) + c.dl_pred_weight * dl
         loss = total.mean()
         metrics = {
-            "loss": float(loss.detach()), "recon_mse": float(rec.detach().mean()) / images[0, 0].numel(),
+            "loss": float(loss.detach()),
+            "recon_mse": float(rec.detach().mean()) / images[0, 0].numel(),
             "kl_l": float(torch.stack(kl_raw_l).mean()),
             "kl_h": float(torch.stack(kl_raw_h).mean()), "dl_pred": float(dl.detach().mean()),
         }

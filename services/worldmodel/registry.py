@@ -4,7 +4,8 @@ Shapes (B batch, T time, E embedding, F decoder features, G×K categorical):
 
 - ``initial(B) -> Belief``
 - ``encode(image (B, 3, H, W)) -> (B, E)``; ``decode(belief) -> (B, 3, H, W)``
-- ``predict(belief, a_prev (B, 2), noise_h (B, Gh) | None) -> (belief', prior_l (B, Gl, Kl), extra)``
+- ``predict(belief, a_prev (B, 2), noise_h (B, Gh) | None)``
+  ``-> (belief', prior_l (B, Gl, Kl), extra)``
   the transition up to the lower prior: every deterministic state and the higher stochastic state of
   step t are new, ``s_l`` is still s^l_{t-1}
 - ``posterior(belief', embed (B, E)) -> q^l (B, Gl, Kl)``

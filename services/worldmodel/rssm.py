@@ -110,6 +110,7 @@ class RSSM(nn.Module):
             raw.append(st["kl_l"].detach())
         rec = recon_loss(self, stack_beliefs(beliefs), images)
         loss = (rec + c.beta * torch.stack(kls, 1)).mean()
-        metrics = {"loss": float(loss.detach()), "recon_mse": float(rec.detach().mean()) / images[0, 0].numel(),
+        metrics = {"loss": float(loss.detach()),
+                   "recon_mse": float(rec.detach().mean()) / images[0, 0].numel(),
                    "kl_l": float(torch.stack(raw).mean()), "kl_h": 0.0, "dl_pred": 0.0}
         return loss, metrics, belief

@@ -143,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
     windows = WindowView(ds, windowing_for(tcfg.seq_len), train_eps)
     if len(windows) == 0:
         raise ValueError(f"no {windows.windowing.window}-step window fits the training episodes "
-                         f"of {args.data} (episode lengths {np.diff(ds.episodes).ravel().tolist()})")
+                         f"of {args.data} (episode lengths "
+                         f"{np.diff(ds.episodes).ravel().tolist()})")
     val_span = _val_spans(ds, val_eps[-1], tcfg)
 
     torch.manual_seed(tcfg.seed)

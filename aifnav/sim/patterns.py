@@ -1,0 +1,139 @@
+"""The nine location–orientation patterns of the paper's Fig. 5 and its 18 navigation cases.
+
+Three start locations, one in front of each chair-lined wall (A west, B north, C east), all
+1.6 m from their wall and centred on the middle desk of the run, so the wall-facing views show
+the same desks and identical black chairs (the aliased views). Each location also has an
+interior-facing orientation that sees the table, stools and the distinct walls (door,
+whiteboard, bookshelf). Patterns 1–6: odd = interior-facing, even = wall-facing at the same
+location (1/2 = A, 3/4 = B, 5/6 = C). Patterns 7–9 are goal poses whose views each show a
+particular stool: 7 the red stool by the bookshelf (SW), 8 the green stool by the door (SE),
+9 the second red stool in the north-east.
+
+Cases: 6 starts × 3 goals = 18 (paper Section IV-D); ``exploration`` marks wall-facing starts,
+where the robot must move to find out where it is before the goal can be pursued.
+
+Goal area ("where the goal image is observable"): within GOAL_RADIUS = 0.5 m of the goal
+position and GOAL_YAW_TOL = 35° of its heading. At 0.5 m and 35° off, the goal's landmark stool
+is still in view of the 106°-wide camera, which is what "observable" means here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from aifnav.sim.layout import ROOM_L, ROOM_W
+from aifnav.sim.robot import Pose, wrap
+from aifnav.sim.scene import ROBOT_RADIUS
+
+if TYPE_CHECKING:
+    from aifnav.sim.room import Room
+
+GOAL_RADIUS = 0.5  # m
+GOAL_YAW_TOL = math.radians(35.0)
+ROLES = ("interior", "wall", "goal")
+
+
+@dataclass(frozen=True)
+class Pattern:
+    name: str
+    x: float
+    y: float
+    yaw: float
+    role: str  # 'interior' | 'wall' | 'goal'
+
+    @property
+    def pose(self) -> Pose:
+        return (self.x, self.y, self.yaw)
+
+
+@dataclass(frozen=True)
+class Case:
+    case_id: int
+    start: int  # pattern id 1..6
+    goal: int  # pattern id 7..9
+    exploration: bool  # start faces the aliased wall
+
+
+PATTERNS: dict[int, Pattern] = {
+    1: Pattern("A-interior", 1.6, 3.9, -1.75, "interior"),
+    2: Pattern("A-wall", 1.6, 3.9, math.pi, "wall"),
+    3: Pattern("B-interior", 2.35, 4.7, -0.75, "interior"),
+    4: Pattern("B-wall", 2.35, 4.7, math.pi / 2, "wall"),
+    5: Pattern("C-interior", 3.1, 3.9, -1.4, "interior"),
+    6: Pattern("C-wall", 3.1, 3.9, 0.0, "wall"),
+    7: Pattern("goal-red-shelf", 1.6, 1.9, -2.4, "goal"),
+    8: Pattern("goal-green-door", 2.0, 1.6, -0.4, "goal"),
+    9: Pattern("goal-red-northeast", 3.35, 3.1, 1.65, "goal"),
+}
+
+START_PATTERNS = (1, 2, 3, 4, 5, 6)
+GOAL_PATTERNS = (7, 8, 9)
+
+CASES: list[Case] = [
+    Case(case_id=i + 1, start=s, goal=g, exploration=PATTERNS[s].role == "wall")
+    for i, (s, g) in enumerate((s, g) for s in START_PATTERNS for g in GOAL_PATTERNS)
+]
+
+# Unseen-obstacle setting (paper Section IV-F): the two cases whose start and goal views both
+# show a stool. Their conditions, as Room variants for the trial and for rendering the goal:
+#   unknown start only : room "main+swap:<stool>=<new>",  goal rendered in "main"
+#   unknown goal only  : room "main",                     goal rendered in "main+swap:..."
+#   both unknown       : both "main+swap:..."
+#   unseen obstacle    : room "unseen" (extra blue/yellow stools), goal rendered in "main"
+UNSEEN_CASES: dict[int, dict[str, str]] = {
+    1: {"stool": "red_a", "swap": "blue"},  # A-interior → goal 7, red stool in both views
+    15: {"stool": "green", "swap": "yellow"},  # C-interior → goal 8, green stool in both views
+}
+
+
+def pattern(pid: int) -> Pattern:
+    if pid not in PATTERNS:
+        raise ValueError(f"pattern must be one of {sorted(PATTERNS)}, got {pid!r}")
+    return PATTERNS[pid]
+
+
+def yaw_error(a: float, b: float) -> float:
+    return abs(wrap(a - b))
+
+
+def in_goal_area(pose: Pose, goal_pattern_id: int) -> bool:
+    """Whether ``pose`` (room frame) is inside the goal area of pattern ``goal_pattern_id``."""
+    g = pattern(goal_pattern_id)
+    return (math.hypot(pose[0] - g.x, pose[1] - g.y) <= GOAL_RADIUS
+            and yaw_error(pose[2], g.yaw) <= GOAL_YAW_TOL)
+
+
+def in_pose_area(pose: Pose, goal: Pose) -> bool:
+    """The same tolerance around an arbitrary goal pose (random-goal setting)."""
+    return (math.hypot(pose[0] - goal[0], pose[1] - goal[1]) <= GOAL_RADIUS
+            and yaw_error(pose[2], goal[2]) <= GOAL_YAW_TOL)
+
+
+def random_free_pose(rng: np.random.Generator, room: Room, clearance: float = 0.05,
+                     max_tries: int = 10_000) -> Pose:
+    """A pose uniform over the free floor (footprint ≥ ``clearance`` from everything), yaw
+    uniform in (-π, π]."""
+    r = ROBOT_RADIUS + clearance
+    for _ in range(max_tries):
+        x = float(rng.uniform(r, ROOM_W - r))
+        y = float(rng.uniform(r, ROOM_L - r))
+        if room.is_free((x, y, 0.0), clearance):
+            return (x, y, float(rng.uniform(-math.pi, math.pi)))
+    raise RuntimeError(f"no free pose with clearance {clearance} found in {max_tries} tries")
+
+
+def random_goal_pose(rng: np.random.Generator, room: Room, min_view: float = 0.8,
+                     clearance: float = 0.1, max_tries: int = 10_000) -> Pose:
+    """A random goal pose for the random setting: free, and not staring into something closer
+    than ``min_view`` metres (a goal image of a chair back 10 cm away tells nothing)."""
+    for _ in range(max_tries):
+        x, y, yaw = random_free_pose(rng, room, clearance)
+        ahead = (x + min_view * math.cos(yaw), y + min_view * math.sin(yaw), yaw)
+        mid = (x + 0.5 * min_view * math.cos(yaw), y + 0.5 * min_view * math.sin(yaw), yaw)
+        if room.is_free(mid) and room.is_free(ahead):
+            return (x, y, yaw)
+    raise RuntimeError(f"no goal pose with a {min_view} m view found in {max_tries} tries")

@@ -1,0 +1,76 @@
+"""The world model as the service uses it: numpy in, numpy out, one robot's belief at a time.
+
+Images arrive as camera frames (240×320 RGB uint8) and are shrunk exactly as the dataset was
+(``aifnav.data.dataset.resize``), so the service sees what training saw.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from aifnav.data.dataset import resize
+from services.worldmodel.belief import Belief
+from services.worldmodel.checkpoint import load_feature, load_world_model
+from services.worldmodel.imagine import efe_terms
+
+
+def pick_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device is available")
+    return torch.device(device)
+
+
+class Engine:
+    """A trained world model + feature encoder f on one device."""
+
+    def __init__(self, model: torch.nn.Module, feature: torch.nn.Module,
+                 device: torch.device) -> None:
+        self.model = model.to(device).eval()
+        self.feature_net = feature.to(device).eval()
+        self.device = device
+        self.kind = model.cfg.kind
+        self.hw = tuple(model.cfg.image_hw)
+
+    @classmethod
+    def load(cls, checkpoint: str | Path, feature: str | Path, device: str = "auto",
+             threads: int = 0) -> Engine:
+        if threads > 0:
+            torch.set_num_threads(threads)
+        dev = pick_device(device)
+        return cls(load_world_model(checkpoint, str(dev)), load_feature(feature, str(dev)), dev)
+
+    def _image(self, rgb: np.ndarray) -> torch.Tensor:
+        """(H, W, 3) uint8 → (1, 3, h, w) in [0, 1] at the model's input size."""
+        small = resize(rgb, self.hw)
+        return (torch.from_numpy(np.ascontiguousarray(small)).to(self.device)
+                .permute(2, 0, 1).unsqueeze(0).float().div_(255.0))
+
+    def initial(self) -> Belief:
+        return self.model.initial(1)
+
+    @torch.no_grad()
+    def observe(self, belief: Belief, action_prev, rgb: np.ndarray) -> Belief:
+        """Fold o_t (with a_{t-1}) into the belief: the posterior filtering step."""
+        a = torch.tensor([action_prev], dtype=torch.float32, device=self.device)  # (1, 2)
+        belief, _ = self.model.observe(belief, a, self._image(rgb))
+        return belief
+
+    @torch.no_grad()
+    def feature(self, rgb: np.ndarray) -> torch.Tensor:
+        """f(o) of one camera frame. (D,)"""
+        return self.feature_net(self._image(rgb))[0]
+
+    def efe(self, belief: Belief, candidates: np.ndarray, goal_feature: torch.Tensor,
+            M: int, N: int, seed: int | None) -> tuple[np.ndarray, np.ndarray]:
+        """Per-step epistemic and extrinsic terms of (n, T_F, 2) candidates → two (n, T_F)."""
+        gen = torch.Generator(device=self.device)
+        gen.manual_seed(int(seed) if seed is not None else int(torch.seed() % 2**63))
+        cand = torch.as_tensor(candidates, dtype=torch.float32, device=self.device)
+        epi, ext = efe_terms(self.model, self.feature_net, belief, cand, goal_feature, M, N,
+                             generator=gen)
+        return epi.cpu().numpy(), ext.cpu().numpy()

@@ -1,0 +1,161 @@
+"""The sim bridge over real Zenoh: plans move the MuJoCo robot as unicycle kinematics say."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from aifnav import protocol, transport
+from services.robot_bridge.service import Bridge, BridgeConfig
+from services.robot_bridge.sim import SimBackend
+
+FREE = (2.8, 1.2, 0.0)  # open floor (clearance > 0.8 m)
+WALL = (1.5, 0.8, -math.pi / 2)  # 0.8 m from the entrance wall (y = 0), facing it
+
+
+def unicycle(pose, v, w, dt, steps):
+    """Closed-form unicycle motion under constant (v, w)."""
+    x, y, th = pose
+    t = dt * steps
+    if abs(w) < 1e-9:
+        return x + v * t * math.cos(th), y + v * t * math.sin(th), th
+    return (x + v / w * (math.sin(th + w * t) - math.sin(th)),
+            y - v / w * (math.cos(th + w * t) - math.cos(th)), th + w * t)
+
+
+@pytest.fixture(params=[True, False], ids=["lockstep", "realtime"])
+def sim_net(request, zenoh_pair):
+    a, b, _ = zenoh_pair
+    backend = SimBackend(start=FREE)
+    bridge = Bridge(a, backend, BridgeConfig(backend="sim", lockstep=request.param)).start()
+    obs: list[protocol.Observation] = []
+    lock = threading.Lock()
+
+    def on_obs(s):
+        with lock:
+            obs.append(protocol.decode(protocol.Observation, s.payload.to_bytes()))
+
+    b.declare_subscriber(protocol.key_obs(), on_obs)
+    time.sleep(0.5)
+    yield bridge, b, obs, request.param
+    bridge.close()
+    backend.close()
+
+
+def _reset(b, pose, episode=1):
+    req = protocol.BridgeResetRequest(pose=protocol.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]),
+                                      episode=episode)
+    return transport.request(b, protocol.key_bridge_reset(), req, protocol.Observation, 5.0)
+
+
+def _state(b, since=-1):
+    return transport.request(b, protocol.key_bridge_state(),
+                             protocol.BridgeStateRequest(since_step=since), protocol.BridgeState,
+                             3.0)
+
+
+def _run_plan(b, actions, episode=1, pid="p"):
+    plan = protocol.Plan(plan_id=pid, episode=episode, actions=np.asarray(actions), dt=0.2)
+    b.put(protocol.key_plan(), plan.encode())
+    deadline = time.monotonic() + 2 + 0.3 * len(actions)
+    time.sleep(0.3)
+    while _state(b).plan_active and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
+def test_plan_moves_the_robot_as_unicycle_kinematics_say(sim_net):
+    bridge, b, obs, lockstep = sim_net
+    first = _reset(b, FREE)
+    assert first.step == 0 and first.image.to_array().shape == (240, 320, 3)
+    steps, v, w = 10, 0.2, 0.4
+    _run_plan(b, [[v, w]] * steps)
+    st = _state(b, since=0)
+    want = unicycle(FREE, v, w, 0.2, steps)
+    if lockstep:  # exactly the plan's steps, then frozen
+        assert st.step == steps
+        assert st.pose.x == pytest.approx(want[0], abs=0.01)
+        assert st.pose.y == pytest.approx(want[1], abs=0.01)
+        assert math.remainder(st.pose.yaw - want[2], 2 * math.pi) == pytest.approx(0, abs=0.01)
+        assert st.path.shape == (steps + 1, 4) and np.allclose(st.path[:, 0], np.arange(11))
+        # time is frozen while no plan runs
+        time.sleep(0.5)
+        assert _state(b).step == steps
+    else:  # the clock runs: the robot stops where the plan left it, steps keep coming
+        assert math.hypot(st.pose.x - want[0], st.pose.y - want[1]) < 0.1
+        s0 = _state(b).step
+        time.sleep(0.6)
+        assert _state(b).step >= s0 + 2
+        assert _state(b).last_cmd == (0.0, 0.0)
+    executed = [o.action for o in obs if o.episode == 1 and o.step > 0][:steps]
+    assert np.allclose(executed[: steps - 1], [(v, w)] * (steps - 1), atol=1e-6)
+    assert not any(o.collision for o in obs if o.episode == 1)
+
+
+def test_plan_into_a_wall_counts_one_collision_and_stays_outside(sim_net):
+    bridge, b, obs, lockstep = sim_net
+    _reset(b, WALL)
+    _run_plan(b, [[0.3, 0.0]] * 20)  # 1.2 m towards a wall 0.8 m away
+    st = _state(b)
+    assert st.collisions == 1
+    assert st.pose.y >= 0.17 - 0.005  # footprint radius from the wall at y = 0
+    assert sum(o.collision for o in obs if o.episode == 1) == 1
+
+
+def test_stale_episode_plans_are_dropped(sim_net):
+    bridge, b, obs, lockstep = sim_net
+    _reset(b, FREE, episode=5)
+    _run_plan(b, [[0.2, 0.0]] * 5, episode=4)
+    st = _state(b)
+    assert st.pose.x == pytest.approx(FREE[0], abs=0.02) and not st.plan_active
+
+
+@pytest.mark.parametrize("key", ["plan", "episode", "reset", "state"])
+def test_malformed_payloads_leave_the_bridge_running_and_stopped(sim_net, key, caplog):
+    bridge, b, obs, lockstep = sim_net
+    _reset(b, FREE)
+    k = {"plan": protocol.key_plan(), "episode": protocol.key_episode(),
+         "reset": protocol.key_bridge_reset(), "state": protocol.key_bridge_state()}[key]
+    for junk in (b"\x00junk", msgpack.packb({"pose": {"x": "a"}}), msgpack.packb([1])):
+        if key in ("reset", "state"):
+            replies = list(b.get(k, payload=junk, timeout=3.0))
+            assert replies and replies[0].err is not None
+            assert replies[0].err.payload.to_bytes()
+        else:
+            b.put(k, junk)
+    time.sleep(0.3)
+    if key in ("plan", "episode"):
+        assert any("malformed" in r.message for r in caplog.records)
+    st = _state(b)
+    assert not st.plan_active
+    assert st.pose.x == pytest.approx(FREE[0], abs=0.02)
+    # a reset into a wall is refused, naming the pose, and the old pose is kept
+    bad = protocol.BridgeResetRequest(pose=protocol.Pose2D(x=-1.0, y=0.0, yaw=0.0), episode=1)
+    replies = list(b.get(protocol.key_bridge_reset(), payload=bad.encode(), timeout=3.0))
+    assert replies[0].err is not None and b"pose" in replies[0].err.payload.to_bytes()
+    _run_plan(b, [[0.2, 0.0]] * 3)
+    assert _state(b).pose.x > FREE[0] + 0.05
+
+
+def test_selector_liveliness_delete_aborts_the_plan(sim_net):
+    bridge, b, obs, lockstep = sim_net
+    if lockstep:
+        pytest.skip("in lockstep a plan runs faster than a liveliness change travels")
+    _reset(b, FREE)
+    token = transport.declare_alive(b, protocol.DEFAULT_ROBOT, "selector", "full")
+    time.sleep(0.3)
+    b.put(protocol.key_plan(), protocol.Plan(plan_id="long", episode=1,
+                                             actions=np.tile([[0.1, 0.0]], (50, 1))).encode())
+    time.sleep(0.5)
+    assert _state(b).plan_active
+    token.undeclare()
+    time.sleep(0.5)
+    st = _state(b)
+    assert not st.plan_active and st.last_cmd == (0.0, 0.0)
+
+
