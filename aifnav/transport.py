@@ -21,10 +21,41 @@ from aifnav import protocol
 log = logging.getLogger(__name__)
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
+ZENOH_MODES = ("peer", "client", "router")
+
+
+class _SplitMode(argparse.Action):
+    """``--mode`` for a service whose own mode shares the flag (``serve selector --mode full``):
+    the value sets are disjoint, so each value goes where it belongs."""
+
+    def __init__(self, *args, service_dest: str, service_default: str, **kwargs) -> None:
+        self.service_dest, self.service_default = service_dest, service_default
+        super().__init__(*args, **kwargs)
+
+    def __call__(self, parser, namespace, value, option_string=None) -> None:
+        if value in ZENOH_MODES:
+            namespace.mode = value
+        else:
+            setattr(namespace, self.service_dest, value)
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser,
+                   service_modes: tuple[str, ...] = (), service_default: str = "",
+                   service_dest: str = "service_mode") -> None:
+    """The Zenoh examples' flags. ``service_modes``: values a service's own ``--mode`` takes too
+    (repeat the flag for both: ``--mode client --mode only-extrinsic``)."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--mode", choices=["peer", "client", "router"], default=None,
-                   help="zenoh session mode (default: peer)")
+    if service_modes:
+        parser.set_defaults(**{service_dest: service_default})
+        g.add_argument("--mode", choices=[*ZENOH_MODES, *service_modes], default=None,
+                       action=_SplitMode, service_dest=service_dest,
+                       service_default=service_default,
+                       help=f"zenoh session mode {'|'.join(ZENOH_MODES)} (default: peer) and/or "
+                            f"the service's mode {'|'.join(service_modes)} (default: "
+                            f"{service_default}); repeat the flag to give both")
+    else:
+        g.add_argument("--mode", choices=list(ZENOH_MODES), default=None,
+                       help="zenoh session mode (default: peer)")
     g.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
     g.add_argument("--listen", "-l", action="append", default=[], metavar="ENDPOINT",

@@ -101,3 +101,16 @@ def test_bad_inputs_name_the_field():
         efe_terms(model, feat, b, cands[0], goal, 1, 1)
     with pytest.raises(ValueError, match="M and N"):
         efe_terms(model, feat, b, cands, goal, 0, 1)
+
+
+def test_image_tensor_matches_dataset_frames():
+    import numpy as np
+
+    from aifnav.data.dataset import resize
+    from services.worldmodel.imagine import image_tensor
+
+    rgb = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    x = image_tensor(rgb)
+    assert x.shape == (1, 3, 60, 80) and x.dtype == torch.float32
+    np.testing.assert_array_equal((x[0].permute(1, 2, 0) * 255).round().byte().numpy(),
+                                  resize(rgb, (60, 80)))

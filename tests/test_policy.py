@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from policy_util import propose_request, serving, two_peers, wait_alive
 
 from aifnav import presets, protocol, transport
 from services.policy.actions import HIGH, LOW
@@ -12,6 +11,7 @@ from services.policy.cem import CEMPolicy, cem
 from services.policy.config import CEMConfig, model_config
 from services.policy.registry import POLICIES, Policy
 from services.policy.service import efe_scorer
+from tests.policy_util import propose_request, serving, two_peers, wait_alive
 
 KINDS = sorted(POLICIES)
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from policy_util import images
 
 from aifnav import presets
 from services.policy.config import DiffusionConfig, model_config
 from services.policy.ddim import NoiseSchedule
 from services.policy.diffusion import DiffusionPolicy
 from services.policy.gsp import GaussianSamplingPolicy
+from tests.policy_util import images
 
 
 @pytest.mark.parametrize("schedule", ["squaredcos_cap_v2", "linear"])

@@ -7,11 +7,11 @@ import math
 
 import numpy as np
 import pytest
-from policy_util import make_dataset
 
 from aifnav.eval import policy as ev
 from services.policy.actions import integrate_unicycle
 from services.policy.train import train
+from tests.policy_util import make_dataset
 
 
 def test_unicycle_and_diversity():

@@ -7,10 +7,10 @@ import csv
 import numpy as np
 import pytest
 import torch
-from policy_util import images, make_dataset
 
 from services.policy import checkpoint
 from services.policy.train import PolicySamples, sample_indices, train
+from tests.policy_util import images, make_dataset
 
 
 def test_sample_indices_alignment():
@@ -71,6 +71,17 @@ def test_train_checkpoint_resume_load(tiny_data, tmp_path, kind):
     assert sum(r["split"] == "val" for r in rows) == 2
 
 
+def test_state_dir_keeps_the_checkpoint_small(tiny_data, tmp_path):
+    out, state = tmp_path / "ckpt", tmp_path / "state"
+    r1 = train("gsp", tiny_data, out, preset="tiny", epochs=1, progress=False, state_dir=state)
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "ema.safetensors",
+                                                     "loss.csv", "loss.png"]
+    assert (state / "optimizer.safetensors").is_file() and (state / "model.safetensors").is_file()
+    r2 = train("gsp", tiny_data, out, preset="tiny", resume=True, epochs=2, progress=False)
+    assert r2["step"] == 2 * r1["step"]
+    assert checkpoint.load_policy(out).kind == "gsp"
+
+
 def test_interrupted_save_is_detected(tiny_data, tmp_path):
     out = tmp_path / "d"
     train("gsp", tiny_data, out, preset="tiny", epochs=1, progress=False)
@@ -81,3 +92,30 @@ def test_interrupted_save_is_detected(tiny_data, tmp_path):
     (out / "config.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="interrupted"):
         checkpoint.load_policy(out)
+
+
+def test_ema_warmup_and_buffers():
+    from services.policy.config import model_config
+    from services.policy.gsp import GaussianSamplingPolicy
+
+    model = GaussianSamplingPolicy(model_config("gsp", "tiny"))
+    ema = checkpoint.EMA(model, power=0.75, max_decay=0.9999)
+    assert ema.decay() == 0.0  # the first update copies the weights
+    ema.step = 1000
+    assert ema.decay() == pytest.approx(1 - 1001 ** -0.75)
+    ema.step = 0
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    model.normalizer.a_max.fill_(7.0)
+    ema.update(model)
+    for e, p in zip(ema.model.parameters(), model.parameters(), strict=True):
+        assert torch.equal(e, p)
+    assert ema.model.normalizer.a_max.eq(7.0).all()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    ema.update(model)  # decay(1) = 1 - 2^-0.75 ≈ 0.405
+    d = 1 - 2 ** -0.75
+    e0, p0 = next(ema.model.parameters()), next(model.parameters())
+    torch.testing.assert_close(e0, p0 - 1.0 * (d), atol=1e-6, rtol=0)

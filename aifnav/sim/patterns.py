@@ -66,7 +66,7 @@ PATTERNS: dict[int, Pattern] = {
     5: Pattern("C-interior", 3.1, 3.9, -1.4, "interior"),
     6: Pattern("C-wall", 3.1, 3.9, 0.0, "wall"),
     7: Pattern("goal-red-shelf", 1.6, 1.9, -2.4, "goal"),
-    8: Pattern("goal-green-door", 2.0, 1.6, -0.4, "goal"),
+    8: Pattern("goal-green-door", 2.4, 1.55, -0.35, "goal"),
     9: Pattern("goal-red-northeast", 3.35, 3.1, 1.65, "goal"),
 }
 

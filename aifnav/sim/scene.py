@@ -285,7 +285,11 @@ def build_xml(items: list[Item]) -> str:
     """The MJCF text of the room with ``items`` and the robot."""
     root = ET.Element("mujoco", model="aifnav_room")
     ET.SubElement(root, "compiler", angle="radian")
-    ET.SubElement(root, "option", timestep="0.01")
+    option = ET.SubElement(root, "option", timestep="0.01")
+    # The midphase (per-body AABB tree) drops pairs whose boxes do not overlap, ignoring the
+    # margin, so distances within the margin would be missed: the touching band and the
+    # look-ahead clearance need every pair the broadphase (which honours margins) passes.
+    ET.SubElement(option, "flag", midphase="disable")
     visual = ET.SubElement(root, "visual")
     # Coarse cylinder tessellation: invisible at 240 × 320, and every triangle costs on llvmpipe.
     ET.SubElement(visual, "quality", shadowsize="0", offsamples="0", numslices="12",

@@ -48,7 +48,7 @@ class TeleopConfig:
     progress_weight: float = 0.8
     jitter: float = 0.35  # random score added per candidate: a person is not an optimiser
     # forward, arc, turn, pause, reverse
-    mode_probs: tuple[float, float, float, float, float] = (0.32, 0.36, 0.24, 0.04, 0.04)
+    mode_probs: tuple[float, float, float, float, float] = (0.36, 0.36, 0.2, 0.04, 0.04)
 
 
 MODES = ("forward", "arc", "turn", "pause", "reverse")

@@ -4,9 +4,10 @@
 
     config.json            format, kind, model config, train config, step/epoch, normaliser stats,
                            optimizer hyper-parameters (json); written last, it names the step
-    model.safetensors      raw weights (incl. the action min/max buffers)
-    ema.safetensors        EMA weights: what inference loads
-    optimizer.safetensors  AdamW moments, flattened (resume only)
+    ema.safetensors        EMA weights (incl. the action min/max buffers): what inference loads
+    <state>/model.safetensors      raw weights       } resume only; <state> is ``state_dir``
+    <state>/optimizer.safetensors  AdamW moments     } (default: the checkpoint directory itself),
+                                                       so a deployable checkpoint can stay small
 
 Every file is written to a temporary name in the same directory and ``os.replace``d into place, and
 each safetensors file records the step it belongs to, so a crash mid-save is detected on load.
@@ -81,31 +82,33 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         d = self.decay()
-        for e, p in zip(self.model.state_dict().values(), model.state_dict().values(),
-                        strict=True):
-            if e.dtype.is_floating_point:
-                e.mul_(d).add_(p.detach(), alpha=1 - d)
-            else:
-                e.copy_(p)
+        for e, p in zip(self.model.parameters(), model.parameters(), strict=True):
+            e.mul_(d).add_(p.detach(), alpha=1 - d)
+        # Buffers (the normaliser's min/max) are data, not weights: copied, never averaged.
+        for e, p in zip(self.model.buffers(), model.buffers(), strict=True):
+            e.copy_(p)
         self.step += 1
 
 
 def save(out: str | Path, model: nn.Module, train_cfg=None, ema: EMA | None = None,
          optimizer: torch.optim.Optimizer | None = None, step: int = 0, epoch: int = 0,
-         extra: dict | None = None) -> Path:
+         extra: dict | None = None, state_dir: str | Path | None = None) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    state = Path(state_dir) if state_dir is not None else out
+    state.mkdir(parents=True, exist_ok=True)
     meta = {"format": FORMAT, "version": VERSION, "kind": model.kind,
             "config": model.cfg.model_dump(mode="json"),
             "train": train_cfg.model_dump(mode="json") if train_cfg is not None else None,
             "step": step, "epoch": epoch, "normalizer": model.normalizer.stats(),
-            "ema_step": ema.step if ema is not None else None, **(extra or {})}
-    _save_tensors(out / "model.safetensors", model.state_dict(), step)
+            "ema_step": ema.step if ema is not None else None,
+            "state_dir": "." if state == out else str(state.resolve()), **(extra or {})}
+    _save_tensors(state / "model.safetensors", model.state_dict(), step)
     if ema is not None:
         _save_tensors(out / "ema.safetensors", ema.model.state_dict(), step)
     if optimizer is not None:
         tensors, opt_meta = _flatten_optimizer(optimizer)
-        _save_tensors(out / "optimizer.safetensors", tensors, step)
+        _save_tensors(state / "optimizer.safetensors", tensors, step)
         meta["optimizer"] = opt_meta
     text = json.dumps(meta, indent=1)
     _atomic(out / "config.json", lambda tmp: Path(tmp).write_text(text))
@@ -126,6 +129,11 @@ def read_meta(path: str | Path) -> dict:
     return meta
 
 
+def state_path(path: Path, meta: dict) -> Path:
+    """Where the resume state (raw weights, optimizer) of checkpoint ``path`` lives."""
+    return path / meta.get("state_dir", ".")
+
+
 def _load_tensors(path: Path, step: int) -> dict[str, torch.Tensor]:
     from safetensors import safe_open
 
@@ -142,7 +150,7 @@ def load_state(path: str | Path, which: str = "ema") -> tuple[dict, dict[str, to
     meta = read_meta(path)
     f = path / "ema.safetensors"
     if which == "model" or not f.is_file():
-        f = path / "model.safetensors"
+        f = state_path(path, meta) / "model.safetensors"
     return meta, _load_tensors(f, meta["step"])
 
 
@@ -160,5 +168,5 @@ def load_policy(path: str | Path, device: str = "cpu", which: str = "ema"):
 def load_optimizer(path: str | Path, optimizer: torch.optim.Optimizer, step: int) -> None:
     path = Path(path)
     meta = read_meta(path)
-    tensors = _load_tensors(path / "optimizer.safetensors", step)
+    tensors = _load_tensors(state_path(path, meta) / "optimizer.safetensors", step)
     optimizer.load_state_dict(_unflatten_optimizer(tensors, meta["optimizer"]))

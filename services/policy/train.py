@@ -34,6 +34,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=PRESET_NAMES, default="cpu")
     parser.add_argument("--out", required=True, help="checkpoint directory")
     parser.add_argument("--resume", action="store_true", help="continue from --out")
+    parser.add_argument("--state-dir", default=None,
+                        help="where raw weights + optimizer (resume state) go; default --out")
     parser.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
     parser.add_argument("--max-minutes", type=float, default=None,
                         help="stop (and save) after this wall-clock time; 0 = no limit")
@@ -154,7 +156,7 @@ def plot_losses(csv_path: Path, png_path: Path, title: str) -> None:
 
 def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", resume: bool = False,
           epochs: int | None = None, max_minutes: float | None = None, device: str = "cpu",
-          progress: bool = True) -> dict:
+          progress: bool = True, state_dir: str | Path | None = None) -> dict:
     """Train and checkpoint; returns {"step", "epoch", "train_loss", "val_loss"}."""
     import torch
     from tqdm import tqdm
@@ -171,6 +173,8 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
         if meta["kind"] != kind:
             raise ValueError(f"--resume: {out} holds a {meta['kind']!r} checkpoint, not {kind!r}")
         cfg = type(model_config(kind)).model_validate(meta["config"])
+        if state_dir is None:
+            state_dir = checkpoint.state_path(out, meta)
         tcfg = type(train_config(kind)).model_validate(meta["train"])
     else:
         cfg, tcfg = model_config(kind, preset), train_config(kind, preset)
@@ -219,7 +223,7 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
     epoch = epoch0
 
     def save(ep: int) -> None:
-        checkpoint.save(out, model, tcfg, ema, opt, step=step, epoch=ep,
+        checkpoint.save(out, model, tcfg, ema, opt, step=step, epoch=ep, state_dir=state_dir,
                         extra={"preset": preset, "val_loss": val_loss, "train_loss": train_loss,
                                "data": str(data)})
         plot_losses(csv_path, png_path, f"{kind} ({preset})")
@@ -278,6 +282,6 @@ def run(args: argparse.Namespace) -> int:
 
     with logging_redirect_tqdm():  # log lines above the progress bar, not glued to it
         result = train(args.kind, args.data, args.out, args.preset, args.resume, args.epochs,
-                       args.max_minutes, args.device)
+                       args.max_minutes, args.device, state_dir=args.state_dir)
     log.info("done: %s", result)
     return 0

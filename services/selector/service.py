@@ -68,8 +68,10 @@ class Selector:
         self.history: list[protocol.PlanReport] = []
         r = cfg.robot
         self.pub_plan = session.declare_publisher(protocol.key_plan(r))
+        self.pub_goal = session.declare_publisher(protocol.key_goal(r))
         self._decls = [
             self.pub_plan,
+            self.pub_goal,
             session.declare_subscriber(protocol.key_obs(r), self._on_obs),
             session.declare_subscriber(protocol.key_goal(r), self._on_goal),
             session.declare_subscriber(protocol.key_episode(r), self._on_episode),
@@ -148,9 +150,31 @@ class Selector:
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive[service].add(kind)
+                goal = self.goal if service == "worldmodel" else None
             else:
                 self.alive[service].discard(kind)
+                goal = None
+            gone = sample.kind == zenoh.SampleKind.DELETE and not self.alive[service]
+        if goal is not None:  # a (re)started world model has no goal yet: hand it ours
+            self.pub_goal.put(goal.encode())
+        if gone:
+            self._stop_robot(f"{service} service not alive")
         self.wake.set()
+
+    def _stop_robot(self, why: str) -> None:
+        """Replace the running plan by a single zero step: the robot stops now, not when the
+        plan made with the lost service would have ended."""
+        with self.lock:
+            outstanding, episode = self.outstanding, self.episode
+            latest = self.obs[-1].step if self.obs else -1
+            self.outstanding = None
+        if outstanding is not None and latest < outstanding[1]:  # still running
+            stop = protocol.Plan(plan_id=f"stop-{uuid.uuid4().hex[:8]}", episode=episode,
+                                 actions=np.zeros((1, 2), np.float32), dt=self.cfg.dt,
+                                 stamp=time.time())
+            self.pub_plan.put(stop.encode())
+            log.warning("robot stopped: %s (plan %s aborted)", why, outstanding[0])
+        self._set_report(status="waiting", reason=why)
 
     def _on_report_query(self, query: zenoh.Query) -> None:
         with self.lock:
@@ -277,21 +301,31 @@ class Selector:
         return self.report
 
 
+# EFE sampling per preset. ``cpu``: M = N = 5 → 2 × 2, since one decision costs
+# 8 × M × N × 64 decode + encode + f passes (≈ 0.6 ms each here at the cpu world-model width):
+# 12,800 passes (≈ 8 s) would not fit the 6.4 s a plan lasts, 2,048 (≈ 1.3 s) do, and both levels
+# are still sampled.
+SAMPLING = {"paper": (5, 5), "cpu": (2, 2), "tiny": (1, 2)}
+
+
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
-    parser.add_argument("--mode", default="full", choices=list(efe.MODES))
-    parser.add_argument("--M", type=int, default=5, help="higher-level samples per step")
-    parser.add_argument("--N", type=int, default=5, help="lower-level samples per M")
+    parser.add_argument("--preset", default="cpu", choices=list(SAMPLING),
+                        help="EFE sampling M x N: paper 5x5, cpu 2x2")
+    parser.add_argument("--M", type=int, default=None, help="higher-level samples per step")
+    parser.add_argument("--N", type=int, default=None, help="lower-level samples per M")
     parser.add_argument("--candidates", type=int, default=presets.NUM_CANDIDATES)
     parser.add_argument("--overlap", type=int, default=0,
                         help="plan the next sequence when this many plan steps remain")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--efe-timeout", type=float, default=60.0)
-    transport.add_zenoh_args(parser)
+    transport.add_zenoh_args(parser, service_modes=efe.MODES, service_default="full",
+                             service_dest="efe_mode")
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = SelectorConfig(robot=args.robot, mode=args.mode, M=args.M, N=args.N,
+    m, n = SAMPLING[args.preset]
+    cfg = SelectorConfig(robot=args.robot, mode=args.efe_mode, M=args.M or m, N=args.N or n,
                          num_candidates=args.candidates, overlap=args.overlap, seed=args.seed,
                          efe_timeout=args.efe_timeout)
     stop = transport.StopFlag().install()

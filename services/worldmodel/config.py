@@ -18,7 +18,8 @@ Choices the paper leaves open (all presets):
 - encoder channels (16, 32, 64) → (8, 16, 32), decoder channels 16 → 8 and residual blocks 8 → 4:
   the same model plans, and one decision is 8 candidates × M × N rollouts × 64 steps of
   decode + encode + f inside the 6.4 s a plan lasts; at paper width that is ≈ 2.8 ms a pass
-  (DESIGN §6), at cpu width ≈ 0.6 ms (measured, see the report in ``train.py``), and training
+  (DESIGN §6), at cpu width decode 0.40 + encode 0.23 + f 0.09 ≈ 0.7 ms (batch 200, one thread;
+  a batched EFE call costs ≈ 0.47 ms a rollout step: 8 × 3 × 3 × 64 steps ≈ 2.2 s), and training
   (forward + backward ≈ 3× per image) must fit ~15–20 min on one core.
 - everything else (d^h 32 / τ^h 64, d^l 128 / τ^l 4, s^h 4×4, s^l 8×8, 128-d embedding, both KL
   terms, the d^l prediction, windows 600/100/500, TBPTT 50) is the paper's.
@@ -129,9 +130,10 @@ class WorldModelTrainConfig(_Strict):
     state batch size, learning rate or duration; ``paper`` uses batch 16, 50,000 updates (≈ 40 M
     image-steps, several GPU-hours at paper width).
 
-    ``cpu``: batch 16 → 8 and 50,000 → ``updates`` that fit ~15–20 min on one core (measured
-    ≈ 0.4 s an update at cpu width, batch 8 × 50 steps), learning rate 3e-4 → 1e-3 so the few
-    thousand updates one core affords converge. ``tiny``: tests.
+    ``cpu``: batch 16 → 8 and 50,000 → 1,100 updates, which fit ~15–20 min on one core (measured
+    ≈ 0.85 s an update at cpu width, batch 8 × 50 steps; the cost is linear in batch, images
+    dominate, so batch 8 buys twice the updates of batch 16 for the same images); learning rate
+    3e-4 → 1e-3 so the ~1,000 updates one core affords converge. ``tiny``: tests.
     """
 
     batch_size: int = Field(default=16, ge=1)
@@ -153,7 +155,7 @@ class WorldModelTrainConfig(_Strict):
 
 
 WORLD_MODEL_TRAIN_PRESETS: dict[str, dict] = {
-    "cpu": {"batch_size": 8, "updates": 2500, "lr": 1e-3},
+    "cpu": {"batch_size": 8, "updates": 1100, "lr": 1e-3, "ckpt_every": 100},
     "tiny": {"batch_size": 2, "seq_len": 20, "tbptt": 10, "updates": 4, "lr": 1e-3,
              "ckpt_every": 2},
 }
@@ -190,7 +192,8 @@ class FeatureTrainConfig(_Strict):
     only consistent inside an episode, and a bounded gap bounds its drift while 400 steps (80 s,
     up to ~24 m driven) still spans the whole room, revisits included.
 
-    ``cpu``: 20,000 → ``updates`` that fit ~10 min on one core, batch 128 pairs → 64.
+    ``cpu``: 20,000 → 6,000 updates and batch 128 pairs → 64, ~8 min on one core (≈ 70 ms an
+    update measured), learning rate 3e-4 → 1e-3 for the shorter schedule.
     """
 
     batch_size: int = Field(default=128, ge=2)
@@ -204,7 +207,7 @@ class FeatureTrainConfig(_Strict):
 
 
 FEATURE_TRAIN_PRESETS: dict[str, dict] = {
-    "cpu": {"batch_size": 64, "updates": 3000, "lr": 1e-3},
+    "cpu": {"batch_size": 64, "updates": 6000, "lr": 1e-3},
     "tiny": {"batch_size": 8, "updates": 4, "lr": 1e-3, "max_gap": 20, "eval_pairs": 50,
              "ckpt_every": 2},
 }

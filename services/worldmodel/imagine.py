@@ -37,6 +37,15 @@ from services.worldmodel.belief import Belief, kl_categorical, sample_st
 from services.worldmodel.feature import feature_mse
 
 
+def image_tensor(rgb, hw: tuple[int, int] = (60, 80)) -> torch.Tensor:
+    """A camera/goal frame (H, W, 3) uint8 RGB → the models' input (1, 3, h, w) in [0, 1],
+    shrunk by area averaging exactly as the dataset's 60×80 frames were."""
+    from aifnav.data.dataset import resize
+
+    small = resize(rgb, hw)
+    return torch.from_numpy(small.copy()).permute(2, 0, 1)[None].float().div_(255.0)
+
+
 class EFENoise(NamedTuple):
     """Uniform noise of one EFE call; see the module docstring for the indexing."""
 
@@ -51,11 +60,16 @@ def _groups(model) -> tuple[int, int]:
 
 
 def draw_noise(model, steps: int, m: int, n: int, generator: torch.Generator | None = None,
-               dtype: torch.dtype = torch.float32) -> EFENoise:
+               dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
+               ) -> EFENoise:
+    """Uniforms drawn on the generator's device (a CUDA generator draws on the GPU), in the
+    order h, prior, post, then moved to ``device``."""
     gh, gl = _groups(model)
-    kw = {"generator": generator, "dtype": dtype}
-    return EFENoise(torch.rand(steps, m, gh, **kw), torch.rand(steps, m, n, gl, **kw),
-                    torch.rand(steps, m, n, gl, **kw))
+    kw = {"generator": generator, "dtype": dtype,
+          "device": generator.device if generator is not None else device}
+    noise = EFENoise(torch.rand(steps, m, gh, **kw), torch.rand(steps, m, n, gl, **kw),
+                     torch.rand(steps, m, n, gl, **kw))
+    return EFENoise(*(x.to(device) for x in noise))
 
 
 @torch.no_grad()
@@ -79,16 +93,16 @@ def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
     if M < 1 or N < 1:
         raise ValueError(f"M and N must be >= 1, got M={M}, N={N}")
     n, steps, _ = candidates.shape
-    dtype = belief.d_l.dtype
+    dtype, device = belief.d_l.dtype, belief.d_l.device
     if noise is None:
-        noise = draw_noise(model, steps, M, N, generator, dtype)
+        noise = draw_noise(model, steps, M, N, generator, dtype, device)
     gh, gl = noise.h.shape[-1], noise.prior.shape[-1]
     batch = n * M * N
     b = belief.repeat(batch)
-    acts = candidates.to(dtype).repeat_interleave(M * N, dim=0)  # (B, T, 2), order (i, m, j)
-    goal = goal_feature.to(dtype).view(1, -1)
-    epistemic = torch.empty(n, steps, dtype=dtype)
-    extrinsic = torch.empty(n, steps, dtype=dtype)
+    acts = candidates.to(device, dtype).repeat_interleave(M * N, dim=0)  # (B, T, 2), (i, m, j)
+    goal = goal_feature.to(device, dtype).view(1, -1)
+    epistemic = torch.empty(n, steps, dtype=dtype, device=device)
+    extrinsic = torch.empty(n, steps, dtype=dtype, device=device)
     for t in range(steps):
         u_h = noise.h[t].view(1, M, 1, gh).expand(n, M, N, gh).reshape(batch, gh)
         u_prior = noise.prior[t].view(1, M, N, gl).expand(n, M, N, gl).reshape(batch, gl)

@@ -30,7 +30,7 @@ log = logging.getLogger("aifnav.worldmodel")
 class RobotState:
     belief: object = None  # services.worldmodel.belief.Belief, batch 1
     step: int = -1
-    episode: int = 0
+    episode: int | None = None  # None: not known yet (this service just started)
     goal_feature: object = None  # (D,) tensor
     goal_name: str = ""
     pending: list = field(default_factory=list)  # (deadline, query, request)
@@ -138,19 +138,24 @@ class WorldModelService:
         state.pending.append((time.monotonic() + 30.0, query, req, goal))
 
     def _serve_pending(self, state: RobotState) -> None:
+        """Answer the queries whose belief is ready.
+
+        A query waits until the belief holds its episode's observation ``min_belief_step``; the
+        episode message or that observation may still be in flight. A service that has just
+        started (episode unknown) answers at once from the prior: in lockstep no observation
+        would come until a plan runs, and the next observations then fold into the belief.
+        """
         keep = []
         for deadline, query, req, goal in state.pending:
-            stale = req.episode is not None and req.episode != state.episode
-            if not stale and state.step < req.min_belief_step:
+            fresh = state.episode is None
+            same = req.episode is None or req.episode == state.episode
+            if not fresh and not (same and state.step >= req.min_belief_step):
                 if time.monotonic() < deadline:
                     keep.append((deadline, query, req, goal))
                 else:
-                    query.reply_err(f"EfeRequest.min_belief_step: {req.min_belief_step} never "
-                                    f"reached (belief at step {state.step})".encode())
-                continue
-            if stale:
-                query.reply_err(f"EfeRequest.episode: {req.episode}, the belief is of episode "
-                                f"{state.episode}".encode())
+                    query.reply_err(f"EfeRequest.min_belief_step: step {req.min_belief_step} of "
+                                    f"episode {req.episode} never reached (belief at step "
+                                    f"{state.step} of episode {state.episode})".encode())
                 continue
             t0 = time.perf_counter()
             goal_feature = state.goal_feature if goal is None else self.engine.feature(goal)

@@ -8,10 +8,10 @@ so ``--resume`` restarts exactly there: the sampling RNG of iteration k is seede
 which needs no saved RNG state. Writes ``loss.csv`` (one row per update, held-out loss at each
 checkpoint) and ``loss.png`` beside the checkpoint.
 
-Measured cost (this machine, one thread, ``python -m`` timing in the training log): cpu preset
-≈ 0.8 s an update (8 × 50 images), so 1,200 updates ≈ 16 min; the paper width ≈ 1.7 s an update
-at batch 8 here, and the ``paper`` preset (batch 16, 50,000 updates) is ≈ 45 h on this CPU —
-a GPU job.
+Measured cost (this machine, one thread; ``train_seconds`` in config.json): cpu preset ≈ 0.85 s
+an update (8 × 50 images), so 1,100 updates ≈ 16 min; the paper width ≈ 1.7 s an update at
+batch 8 here, and the ``paper`` preset (batch 16, 50,000 updates) is ≈ 47 h on this CPU — a GPU
+job.
 """
 
 from __future__ import annotations
