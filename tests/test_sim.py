@@ -6,7 +6,6 @@ import itertools
 import math
 import time
 
-import aifnav.sim  # noqa: F401  (EGL before MuJoCo)
 import numpy as np
 import pytest
 
@@ -63,7 +62,7 @@ def test_step_clips_to_velocity_limits(room):
 
 
 def test_drive_into_wall_counts_one_onset_and_stays_outside(room):
-    room.reset((2.0, 0.8, -math.pi / 2))  # facing the entrance wall (y = 0)
+    room.reset((1.6, 0.8, -math.pi / 2))  # facing the entrance wall (y = 0)
     onsets = [room.step(MAX_LINEAR, 0.0) for _ in range(20)]  # 1.2 m of commands for 0.63 m
     assert sum(onsets) == 1 and room.collisions == 1
     gap = room.pose[1] - ROBOT_RADIUS

@@ -56,12 +56,18 @@ def trial_specs(setting: str, trials: int, seed: int = 0, method: str = "ours"):
             specs.append(TrialSpec(f"random-{k}", tuple(start), tuple(goal), False, trial=0))
         room.close()
     elif setting == "unseen":
-        for case_id, start, goal, variant, goal_variant in pt.unseen_conditions():
-            s, g = pt.PATTERNS[start], pt.PATTERNS[goal]
-            for k in range(trials):
-                specs.append(TrialSpec(case_id, (s.x, s.y, s.yaw), (g.x, g.y, g.yaw),
-                                       s.role == "wall", variant=variant,
-                                       goal_variant=goal_variant, goal_pattern=goal, trial=k))
+        for case_id, swap in pt.UNSEEN_CASES.items():
+            c = next(c for c in pt.CASES if c.case_id == case_id)
+            s, g = pt.PATTERNS[c.start], pt.PATTERNS[c.goal]
+            swapped = f"main+swap:{swap['stool']}={swap['swap']}"
+            conditions = {"start-unknown": (swapped, "main"), "goal-unknown": ("main", swapped),
+                          "both-unknown": (swapped, swapped), "obstacle-only": ("unseen", "main")}
+            for cond, (variant, goal_variant) in conditions.items():
+                for k in range(trials):
+                    specs.append(TrialSpec(f"{case_id}-{cond}", (s.x, s.y, s.yaw),
+                                           (g.x, g.y, g.yaw), c.exploration, variant=variant,
+                                           goal_variant=goal_variant, goal_pattern=c.goal,
+                                           trial=k))
     else:
         raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
     return specs
@@ -72,7 +78,7 @@ def in_goal_fn(spec):
 
     if spec.goal_pattern is not None:
         return lambda pose: pt.in_goal_area(pose, spec.goal_pattern)
-    return lambda pose: pt.in_goal_pose_area(pose, spec.goal)
+    return lambda pose: pt.in_pose_area(pose, spec.goal)
 
 
 def load_done(path: Path) -> dict[tuple[str, int], dict]:

@@ -3,8 +3,8 @@
 Cells are ``cell`` × ``cell`` metres (0.25 m); a cell counts as free space if the footprint fits
 with ``clearance`` (5 cm) to spare with its centre somewhere in it, on a 5 cm grid, and that spot
 is connected to the open floor (pockets behind chairs the robot cannot reach do not count).
-Headings fall into ``headings`` bins (8 → 45° each). The two numbers reported: fraction of free cells visited, and fraction of
-(free cell, heading bin) pairs visited.
+Headings fall into ``headings`` bins (8 → 45° each). The two numbers reported: fraction of
+free cells visited, and fraction of (free cell, heading bin) pairs visited.
 """
 
 from __future__ import annotations
@@ -65,7 +65,8 @@ class Coverage:
     @property
     def pair_fraction(self) -> float:
         visited = self.counts > 0
-        return float((visited & self.free[..., None]).sum() / max(self.free.sum() * self.headings, 1))
+        pairs = self.free.sum() * self.headings
+        return float((visited & self.free[..., None]).sum() / max(pairs, 1))
 
     def summary(self) -> dict:
         return {"cell_m": self.cell, "heading_bins": self.headings,

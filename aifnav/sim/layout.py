@@ -87,7 +87,8 @@ def _desk_run(wall: str, centres: tuple[float, ...], rng: np.random.Generator) -
         if wall == "west":
             dx, dy, yaw, chair = (DESK_DEPTH / 2, c, 0.0, (CHAIR_FROM_WALL, c))
         elif wall == "east":
-            dx, dy, yaw, chair = (ROOM_W - DESK_DEPTH / 2, c, math.pi, (ROOM_W - CHAIR_FROM_WALL, c))
+            dx, dy, yaw = ROOM_W - DESK_DEPTH / 2, c, math.pi
+            chair = (ROOM_W - CHAIR_FROM_WALL, c)
         elif wall == "north":
             dx, dy, yaw, chair = (c, ROOM_L - DESK_DEPTH / 2, -math.pi / 2,
                                   (c, ROOM_L - CHAIR_FROM_WALL))

@@ -5,26 +5,28 @@
 with a MuJoCo contact query; a substep that would penetrate anything stops the motion at the last
 free substep, so the robot never passes through or ends inside an obstacle.
 
-Collisions are counted as contact onsets: a blocked substep counts 1 only if the robot was not
-already touching something (clearance below the contact margin, 2 cm). Staying pressed against
-a wall, or turning in place there, is one collision, not one per step.
+Collisions are counted as contact onsets: a blocked substep counts 1 unless the robot is still
+in the contact it made earlier. A contact lasts until the robot has moved out of the touching
+band (clearance ≥ the contact margin, 2 cm). Staying pressed against a wall, or turning in place
+there and pushing again, is one collision, not one per step.
 
 Odometry (``Room.odom``) is :class:`aifnav.sim.robot.WheelOdometry` over the motion actually
 achieved, in the odometry frame: (0, 0, 0) at reset. ``Room.pose`` is ground truth, for
 evaluation and coverage only.
+
+Importing this module imports :mod:`aifnav.sim` first, which selects EGL for MuJoCo.
 """
 
 from __future__ import annotations
 
 import math
 
-import aifnav.sim  # noqa: F401  (selects EGL before MuJoCo is imported)
 import numpy as np
 
 from aifnav.presets import CAMERA_HW, DT, MAX_ANGULAR, MAX_LINEAR, MIN_LINEAR
 from aifnav.sim.layout import ROOM_L, ROOM_W, items_for
 from aifnav.sim.robot import ContactQuery, Pose, WheelOdometry, unicycle_substeps, wrap
-from aifnav.sim.scene import CONTACT_MARGIN, ROBOT_RADIUS, build_model
+from aifnav.sim.scene import ROBOT_RADIUS, build_model
 
 
 class Room:
@@ -46,7 +48,7 @@ class Room:
         self.rng = np.random.default_rng(seed)
         self.odometry = WheelOdometry(self.rng, odom_noise)
         self._camera = None
-        self._touching = False
+        self._in_contact = False
         self._free_grids: dict[tuple[float, float], np.ndarray] = {}
         self.pose: Pose | None = None
         self.collisions = 0
@@ -72,7 +74,7 @@ class Room:
                              f"{sorted(set(h.split('/')[0] for h in hits))}")
         self.pose = (x, y, wrap(yaw))
         self.odometry.reset()
-        self._touching = self.query.min_dist(self.pose) < self.query.margin
+        self._in_contact = False
         self.collisions = 0
         self.steps = 0
         self.last_command = (0.0, 0.0)
@@ -95,12 +97,13 @@ class Room:
         for p in unicycle_substeps(self.pose, v, w, dt, n):
             d = self.query.min_dist(p)
             if d < 0.0:
-                if not self._touching:
+                if not self._in_contact:
                     onsets = 1
-                self._touching = True
+                self._in_contact = True
                 break
             pose, done = p, done + 1
-            self._touching = d < self.query.margin
+            if d >= self.query.margin:
+                self._in_contact = False
         self.pose = (pose[0], pose[1], wrap(pose[2]))
         if done:
             self.odometry.update(v, w, dt * done / n, done)

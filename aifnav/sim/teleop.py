@@ -30,8 +30,8 @@ import numpy as np
 
 from aifnav.presets import DT, MAX_ANGULAR, MAX_LINEAR, MIN_LINEAR
 from aifnav.sim.coverage import Coverage
-from aifnav.sim.room import Room
 from aifnav.sim.robot import Pose, unicycle_substeps, wrap
+from aifnav.sim.room import Room
 
 
 @dataclass

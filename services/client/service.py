@@ -23,6 +23,7 @@ class Client:
         self.pub_goal = session.declare_publisher(protocol.key_goal(robot))
         self.pub_episode = session.declare_publisher(protocol.key_episode(robot))
         self._alive: set[str] = set()
+        self._subs: list = []
         self._tok = session.liveliness().declare_subscriber(
             protocol.key_alive_any(robot), self._on_alive, history=True)
 
@@ -90,7 +91,19 @@ class Client:
         return transport.request(self.session, protocol.key_bridge_reset(self.robot), req,
                                  protocol.Observation, timeout)
 
+    def watch_obs(self, callback) -> None:
+        """Call ``callback(Observation)`` for every observation of this robot."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(protocol.decode(protocol.Observation, transport.payload_bytes(sample)))
+            except protocol.ProtocolError:
+                pass
+        self._subs.append(self.session.declare_subscriber(protocol.key_obs(self.robot),
+                                                          on_sample))
+
     def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
         self._tok.undeclare()
         self.pub_goal.undeclare()
         self.pub_episode.undeclare()

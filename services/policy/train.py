@@ -134,15 +134,20 @@ def plot_losses(csv_path: Path, png_path: Path, title: str) -> None:
 
     rows = list(csv.DictReader(csv_path.open()))
     fig, ax = plt.subplots(figsize=(6, 3.5))
+    positive = True
     for split, style in (("train", "-"), ("val", "o-")):
         pts = [(int(r["step"]), float(r["loss"])) for r in rows if r["split"] == split]
         if not pts:
             continue
         x, y = np.array(pts).T
-        if split == "train" and len(y) > 20:  # smooth the noisy per-step loss
+        if split == "train" and len(y) > 20:  # smooth the noisy per-step loss (no edge dip)
             w = max(1, len(y) // 50)
-            y = np.convolve(y, np.ones(w) / w, mode="same")
+            y = np.convolve(y, np.ones(w) / w, mode="valid")
+            x = x[w - 1:]
         ax.plot(x, y, style, label=split, ms=3)
+        positive = positive and bool((y > 0).all())
+    if positive:  # an NLL can be negative; an MSE reads best on a log axis
+        ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     ax.set_title(title)
