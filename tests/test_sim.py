@@ -240,3 +240,38 @@ def test_cli_snapshot_and_map(tmp_path):
                  "--out", str(tmp_path / "q.png")]) == 0
     assert main(["sim", "map", "--out", str(tmp_path / "map.png")]) == 0
     assert (tmp_path / "map.png").stat().st_size > 10_000
+
+
+def test_unseen_cases_show_their_stool_at_start_and_goal():
+    from aifnav.sim.patterns import UNSEEN_CASES
+
+    cases = {c.case_id: c for c in CASES}
+    with Room(camera_hw=(60, 80)) as main:
+        for case_id, spec in UNSEEN_CASES.items():
+            case = cases[case_id]
+            assert not case.exploration
+            with Room(f"main+swap:{spec['stool']}={spec['swap']}", camera_hw=(60, 80)) as swap:
+                for pid in (case.start, case.goal):
+                    pose = PATTERNS[pid].pose
+                    diff = np.abs(swap.render(pose).astype(int) - main.render(pose)).max(-1)
+                    # a far stool is a handful of pixels at 60 × 80 (≈ 7–10), a near one ≈ 50
+                    changed = int((diff > 40).sum())
+                    assert changed >= 5, f"case {case_id}: stool not visible in pattern {pid}"
+
+
+def test_render_pattern_and_draw_room(room):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from aifnav.sim.plot import draw_room
+    from aifnav.sim.render import render_pattern
+
+    img = render_pattern(8, hw=(60, 80))
+    room.reset(PATTERNS[8].pose)
+    assert img.shape == (60, 80, 3) and np.array_equal(img, room.render())
+    fig, ax = plt.subplots()
+    draw_room(ax, room=room)
+    assert len(ax.patches) > 100  # furniture footprints + pattern arrows + goal areas
+    plt.close(fig)

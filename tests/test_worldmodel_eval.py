@@ -37,7 +37,8 @@ def test_eval_imagine_cli(tmp_path):
     table = (res / "table1.md").read_text()
     assert "| mtrssm |" in table and "| rssm |" in table
     js = json.loads((res / "table1.json").read_text())
-    for row in js["rows"]:
+    assert "| (hold last observed frame) |" in table
+    for row in js["rows"][:2]:
         assert 0 < row["parameters"] and -1 <= row["imag_ssim"] <= 1 and row["imag_psnr"] > 0
     for name in ("strip.png", "ssim_vs_horizon.png", "pca_mtrssm.png", "pca_rssm.png"):
         assert (res / name).is_file(), name

@@ -8,6 +8,8 @@ Fig. 4; s^l from the lower prior), compared with the real frames. SSIM and PSNR 
 ``skimage.metrics`` on 60×80 RGB in [0, 1]; mean ± std over sequences (the paper's ±). The paper
 also reports LPIPS, which needs a pretrained network we do not ship; PSNR stands in.
 
+Two reference rows need no model: the last observed frame held, and the mean training frame.
+
 Writes to ``--out``: ``table1.md`` (+ ``table1.json``), ``ssim_vs_horizon.png``,
 ``strip.png`` (Fig. 10: real vs imagined frames every 20 steps), and ``pca_<model>.png``
 (Fig. 11: PCA of the deterministic states and the image embedding over the training episodes, a
@@ -266,6 +268,21 @@ def run(args: argparse.Namespace) -> int:
         log.info("%s: imag SSIM %.3f (%.0f s)", name, row["imag_ssim"].mean(),
                  time.perf_counter() - t0)
 
+    # reference rows that need no model, to say what an SSIM value means on this data:
+    # the last observed frame held for 200 steps, and the mean training frame
+    o = args.observe
+    hold = np.repeat(real[:, o - 1:o], real.shape[1], axis=1)
+    tr = np.concatenate([np.arange(*ds.episodes[e]) for e in train_eps])[::50]
+    mean_img = np.asarray(frames[np.sort(tr)], np.float64).mean(0) / 255.0
+    for name, pred in (("(hold last observed frame)", hold),
+                       ("(mean training frame)", np.broadcast_to(mean_img, real.shape))):
+        ssim, psnr = frame_metrics(real, pred)
+        rows.append({"model": name, "parameters": 0, "core_parameters": 0,
+                     "recon_ssim": ssim[:, :o].mean(1), "recon_psnr": psnr[:, :o].mean(1),
+                     "imag_ssim": ssim[:, o:].mean(1), "imag_psnr": psnr[:, o:].mean(1),
+                     "decode_ms": 0.0, "encode_ms": 0.0})
+        curves[name] = ssim.mean(0)
+
     ms = lambda a: f"{a.mean():.3f} ± {a.std():.3f}"  # noqa: E731
     lines = [
         f"World-model size and {args.imagine}-step prediction quality "
@@ -276,6 +293,10 @@ def run(args: argparse.Namespace) -> int:
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        if not r["parameters"]:
+            lines.append(f"| {r['model']} | — | {ms(r['recon_psnr'])} | {ms(r['recon_ssim'])} "
+                         f"| {ms(r['imag_psnr'])} | {ms(r['imag_ssim'])} | — |")
+            continue
         lines.append(
             f"| {r['model']} | {r['parameters']:,} / {r['core_parameters']:,} "
             f"| {ms(r['recon_psnr'])} | {ms(r['recon_ssim'])} | {ms(r['imag_psnr'])} "
@@ -292,7 +313,8 @@ def run(args: argparse.Namespace) -> int:
 
     fig, ax = plt.subplots(figsize=(6, 3))
     for name, c in curves.items():
-        ax.plot(np.arange(1, len(c) + 1), c, label=name, lw=1)
+        ax.plot(np.arange(1, len(c) + 1), c, label=name, lw=1,
+                ls=":" if name.startswith("(") else "-")
     ax.axvline(args.observe, c="k", lw=0.5, ls="--")
     ax.set_xlabel("step (observed | imagined)")
     ax.set_ylabel("SSIM")

@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     word = args.command[-1]
     if word == "map":
         with Room(args.variant) as room:
-            from aifnav.sim.topdown import draw_map
+            from aifnav.sim.plot import draw_map
 
             print(f"wrote {draw_map(room, args.out)}")
         return 0

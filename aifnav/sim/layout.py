@@ -75,8 +75,8 @@ STOOLS: tuple[Item, ...] = (
 # training data never showed, standing in the views of the two cases that see stools at both
 # the start and the goal (see patterns.UNSEEN_CASES).
 UNSEEN_STOOLS: tuple[Item, ...] = (
-    Item("stool", "blue", 1.15, 1.85, color="blue"),
-    Item("stool", "yellow", 3.0, 1.75, color="yellow"),
+    Item("stool", "blue", 1.05, 1.75, color="blue"),
+    Item("stool", "yellow", 3.05, 1.85, color="yellow"),
 )
 
 

@@ -86,7 +86,7 @@ CASES: list[Case] = [
 #   unseen obstacle    : room "unseen" (extra blue/yellow stools), goal rendered in "main"
 UNSEEN_CASES: dict[int, dict[str, str]] = {
     1: {"stool": "red_a", "swap": "blue"},  # A-interior → goal 7, red stool in both views
-    15: {"stool": "green", "swap": "yellow"},  # C-interior → goal 8, green stool in both views
+    14: {"stool": "green", "swap": "yellow"},  # C-interior → goal 8, green stool in both views
 }
 
 
