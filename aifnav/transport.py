@@ -140,7 +140,10 @@ def request(session: zenoh.Session, key: str, message, reply_cls, timeout: float
 
     Raises TimeoutError when nobody answers, RemoteError when the service answered with an error.
     """
-    replies = session.get(key, payload=message.encode(), timeout=timeout)
+    # No consolidation: the default holds replies back until the query completes, i.e. until
+    # the timeout when a single queryable answers.
+    replies = session.get(key, payload=message.encode(), timeout=timeout,
+                          consolidation=zenoh.ConsolidationMode.NONE)
     for reply in replies:
         if reply.ok is not None:
             return protocol.decode(reply_cls, reply.ok.payload.to_bytes())

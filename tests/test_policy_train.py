@@ -119,3 +119,16 @@ def test_ema_warmup_and_buffers():
     d = 1 - 2 ** -0.75
     e0, p0 = next(ema.model.parameters()), next(model.parameters())
     torch.testing.assert_close(e0, p0 - 1.0 * (d), atol=1e-6, rtol=0)
+
+
+def test_lr_schedule_warmup_cosine_and_time_limit():
+    from services.policy.config import TrainConfig
+    from services.policy.train import lr_at
+
+    cfg = TrainConfig(lr=1.0, warmup_steps=10)
+    assert lr_at(0, cfg, 110) == pytest.approx(0.1)
+    assert lr_at(10, cfg, 110) == pytest.approx(1.0)
+    assert lr_at(60, cfg, 110) == pytest.approx(0.5)
+    assert lr_at(110, cfg, 110) == pytest.approx(0.0)
+    assert lr_at(20, cfg, 110, time_frac=1.0) == pytest.approx(0.0)  # out of time: annealed
+    assert lr_at(20, cfg, 110, time_frac=0.5) == pytest.approx(0.5)

@@ -78,7 +78,10 @@ def frame_metrics(real, pred):
         for k in range(t):
             ssim[i, k] = structural_similarity(real[i, k], pred[i, k], channel_axis=-1,
                                                data_range=1.0)
-            psnr[i, k] = peak_signal_noise_ratio(real[i, k], pred[i, k], data_range=1.0)
+            # identical frames (the hold baseline at its own frame) would give inf: cap at 100 dB
+            same = np.array_equal(real[i, k], pred[i, k])
+            psnr[i, k] = 100.0 if same else peak_signal_noise_ratio(real[i, k], pred[i, k],
+                                                                      data_range=1.0)
     return ssim, psnr
 
 

@@ -97,8 +97,12 @@ def pick_scenes(ds, frames: np.ndarray, geometry, rng: np.random.Generator) -> d
         bearing = np.arctan2(rel[np.arange(len(frames)), near, 1],
                              rel[np.arange(len(frames)), near, 0])
         facing = np.abs(np.angle(np.exp(1j * (bearing - poses[:, 2])))) < math.radians(30)
-        corner_score = np.where(facing & (ahead < 1.2), cd, np.inf)
-        obstacle_score = np.where((cd > 1.6) & (ahead > 0.15), np.abs(ahead - 0.45), np.inf)
+        # Approaching, not already touching: some free floor left before the corner.
+        corner_score = np.where(facing & (ahead >= 0.3) & (ahead < 1.2), cd, np.inf)
+        if not np.isfinite(corner_score).any():
+            corner_score = np.where(facing, cd, cd + 10.0)
+        obstacle_score = np.where((cd > 1.6) & (ahead > 0.15), np.abs(ahead - 0.45),
+                                  10.0 + ahead)
         clear_score = -ahead + 0.01 * rng.random(len(frames))
         picks = {"clear": clear_score, "obstacle": obstacle_score, "corner": corner_score}
         return {k: int(frames[int(np.argmin(v))]) for k, v in picks.items()}

@@ -10,22 +10,25 @@ The ``cpu`` overlays (measured on this 2-core machine, one thread per model; cos
 
 Diffusion policy
 - ``down_dims`` (256, 512, 1024) → (32, 64, 128) and ``step_embed_dim`` 256 → 64: the paper-size
-  UNet (65 M parameters) costs ~0.4 s a forward pass of 8 candidates here, i.e. ~4 s a proposal at
-  K = 10 and far too much for a 15-minute one-core training run; the small UNet keeps every part
-  (FiLM on step embedding + keypoints, two residual blocks a level, two down/up levels).
+  UNet (67.1 M parameters) costs 1.37 s a proposal (8 candidates, K = 10) on one core here and far
+  too much for a 15-minute one-core training run; the small one (1.34 M) costs 54 ms a proposal and
+  0.44 s a training step (batch 64 × 4 noise draws) and keeps every part (FiLM on step embedding +
+  keypoints, two residual blocks a level, the paper-size depth of three levels).
 - encoder, keypoints, image size, K = 100 / 10, T_F, schedule: unchanged.
 
 GSP
-- MLP hidden (1024, 1024) → (256, 256): same reason, training time.
+- MLP hidden (1024, 1024) → (256, 256): training time (1.46 M → 0.17 M parameters; a proposal is
+  under 1 ms either way).
 
 CEM
 - ``M``, ``N`` 5 → 2: each of its 10 iterations asks the world model for 50 × M × N rollouts of 64
   steps; at 5 × 5 that is 80,000 decodes a decision (~4 min on this CPU).
 
 Trainer (``TRAIN_PRESETS``)
-- batch 256 → 64, epochs 3000 → a number that fits ~15 min on one core, learning rate 1e-4 → 1e-3
-  with a shorter warm-up: the paper-size schedule needs hours of GPU; a higher rate on a small
-  model converges in the few thousand steps one core affords.
+- batch 256 → 64, epochs 3000 → 200 (diffusion) / 300 (GSP) with ``max_minutes`` 15 (the cosine
+  schedule then anneals by wall-clock, see ``train.lr_at``), learning rate 1e-4 → 1e-3 with a
+  shorter warm-up: the paper-size schedule needs hours of GPU; a higher rate on a small model
+  converges in the ~2,000 steps one core affords.
 - ``noise_draws`` 1 → 4: four (k, ε) draws share one image encoding, which amortises the encoder
   (a third of the step's cost) over more diffusion targets.
 """

@@ -99,11 +99,15 @@ class PolicySamples:
 # --------------------------------------------------------------------------- training
 
 
-def lr_at(step: int, cfg, total: int) -> float:
-    """Linear warm-up then cosine decay (Diffusion Policy's schedule)."""
+def lr_at(step: int, cfg, total: int, time_frac: float = 0.0) -> float:
+    """Linear warm-up then cosine decay (Diffusion Policy's schedule).
+
+    Progress is the larger of steps done / ``total`` and ``time_frac`` (wall-clock used of
+    ``max_minutes``), so a run cut short by its time limit still ends annealed.
+    """
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
-    frac = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
+    frac = max((step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps), time_frac)
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, frac)))
 
 
@@ -223,14 +227,16 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
     steps_per_epoch = math.ceil(len(train_s) / tcfg.batch_size)
     total = steps_per_epoch * tcfg.epochs
     rng = np.random.default_rng(tcfg.seed + epoch0)
-    t_start = time.time()
+    # Wall-clock already spent by earlier runs of this checkpoint counts against max_minutes.
+    t_start = time.time() - (float(meta.get("elapsed_s", 0.0)) if resume else 0.0)
+    limit_s = 60 * tcfg.max_minutes
     train_loss, val_loss = float("nan"), float("nan")
     epoch = epoch0
 
     def save(ep: int) -> None:
         checkpoint.save(out, model, tcfg, ema, opt, step=step, epoch=ep, state_dir=state_dir,
                         extra={"preset": preset, "val_loss": val_loss, "train_loss": train_loss,
-                               "data": str(data)})
+                               "data": str(data), "elapsed_s": time.time() - t_start})
         plot_losses(csv_path, png_path, f"{kind} ({preset})")
 
     bar = tqdm(total=total, initial=step, desc=f"train {kind}", unit="step",
@@ -244,7 +250,8 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
                 imgs, acts = train_s.batch(order[b * tcfg.batch_size:(b + 1) * tcfg.batch_size],
                                            rng)
                 for g in opt.param_groups:
-                    g["lr"] = lr_at(step, tcfg, total)
+                    g["lr"] = lr_at(step, tcfg, total,
+                                    (time.time() - t_start) / limit_s if limit_s else 0.0)
                 loss = model.loss(torch.from_numpy(imgs).to(device),
                                   torch.from_numpy(acts).to(device))
                 opt.zero_grad(set_to_none=True)
@@ -258,7 +265,7 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
                 bar.update(1)
                 bar.set_postfix(epoch=epoch + 1, loss=f"{losses[-1]:.4f}", refresh=False)
         train_loss = float(np.mean(losses))
-        timed_out = tcfg.max_minutes > 0 and time.time() - t_start > 60 * tcfg.max_minutes
+        timed_out = limit_s > 0 and time.time() - t_start > limit_s
         last = epoch + 1 == tcfg.epochs or timed_out
         if (epoch + 1) % tcfg.val_every == 0 or last:
             val_loss = evaluate(ema.model, val_s, tcfg.batch_size)

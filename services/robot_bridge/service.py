@@ -21,6 +21,7 @@ import zenoh
 from pydantic import BaseModel, Field
 
 from aifnav import presets, protocol, transport
+from aifnav.episodes import EpisodeGate
 from services.robot_bridge.frame import Frame
 from services.robot_bridge.player import PlanPlayer
 
@@ -57,6 +58,7 @@ class Bridge:
         self.player = PlanPlayer()
         self.stop = threading.Event()
         self.episode = 0
+        self.gate = EpisodeGate(0)
         self.step = 0
         self.last_cmd = (0.0, 0.0)
         self.last_frame: Frame | None = None
@@ -147,6 +149,8 @@ class Bridge:
             self.player.abort()
             log.error("dropped malformed episode message (robot stopped): %s", exc)
             return
+        if not self.gate.on_episode(ep.episode):
+            return  # already in it (a reset for it arrived first)
         self.player.abort()
         with self._sim_lock:
             self.episode, self.step = ep.episode, 0
@@ -195,6 +199,7 @@ class Bridge:
             except (ValueError, KeyError) as exc:
                 query.reply_err(f"BridgeResetRequest.pose: {exc}".encode())
                 return
+            self.gate.on_episode(req.episode)
             self.episode, self.step = req.episode, 0
             obs = self._publish(frame, (0.0, 0.0))
         query.reply(query.key_expr, obs.encode())

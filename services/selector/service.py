@@ -25,6 +25,7 @@ import zenoh
 from pydantic import BaseModel, Field
 
 from aifnav import presets, protocol, transport
+from aifnav.episodes import EpisodeGate
 from services.selector import efe
 
 log = logging.getLogger("aifnav.selector")
@@ -59,6 +60,7 @@ class Selector:
         self.last_obs_time = 0.0
         self.goal: protocol.Goal | None = None
         self.episode = 0
+        self.gate = EpisodeGate(0)
         self.n = 0
         self.outstanding: tuple[str, int] | None = None  # (plan_id, step at which it ends)
         self.plan_sent_at = 0.0
@@ -104,8 +106,11 @@ class Selector:
             log.error("dropped malformed observation: %s", exc)
             return
         with self.lock:
-            if obs.episode != self.episode:
+            seen = self.gate.on_obs(obs.episode)
+            if seen == "stale":
                 return
+            if seen == "switched":
+                self._clear(obs.episode, "new episode (first observation)")
             if self.obs and obs.step < self.obs[-1].step:
                 self.obs.clear()  # the bridge was reset within the episode
             self.obs.append(obs)
@@ -131,14 +136,19 @@ class Selector:
             log.error("dropped malformed episode message: %s", exc)
             return
         with self.lock:
-            self.episode, self.n = ep.episode, 0
-            self.obs.clear()
-            self.outstanding = None
-            self.history = []
-            self.report = protocol.PlanReport(status="idle", reason="new episode",
-                                              mode=self.cfg.mode, episode=ep.episode)
-        log.info("episode %d: n and plans cleared", ep.episode)
+            if self.gate.on_episode(ep.episode):
+                self._clear(ep.episode, "new episode")
         self.wake.set()
+
+    def _clear(self, episode: int, why: str) -> None:
+        """A new episode: n, observations and plans are cleared (caller holds the lock)."""
+        self.episode, self.n = episode, 0
+        self.obs.clear()
+        self.outstanding = None
+        self.history = []
+        self.report = protocol.PlanReport(status="idle", reason=why, mode=self.cfg.mode,
+                                          episode=episode)
+        log.info("episode %d: n and plans cleared", episode)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from aifnav import protocol, transport
+from aifnav.episodes import EpisodeGate
 
 log = logging.getLogger("aifnav.worldmodel")
 
@@ -30,7 +31,7 @@ log = logging.getLogger("aifnav.worldmodel")
 class RobotState:
     belief: object = None  # services.worldmodel.belief.Belief, batch 1
     step: int = -1
-    episode: int | None = None  # None: not known yet (this service just started)
+    gate: EpisodeGate = field(default_factory=EpisodeGate)  # current None: just started
     goal_feature: object = None  # (D,) tensor
     goal_name: str = ""
     pending: list = field(default_factory=list)  # (deadline, query, request)
@@ -99,9 +100,12 @@ class WorldModelService:
         except protocol.ProtocolError as exc:
             log.error("dropped malformed observation: %s", exc)
             return
-        if obs.episode != state.episode or obs.step == 0 or obs.step <= state.step:
+        seen = state.gate.on_obs(obs.episode)
+        if seen == "stale":
+            return
+        if seen == "switched" or obs.step == 0 or obs.step <= state.step:
             # a new episode, a bridge reset, or time going backwards: start from the prior
-            state.belief, state.episode = self.engine.initial(), obs.episode
+            state.belief = self.engine.initial()
         elif obs.step != state.step + 1:
             log.warning("observation gap: step %d after %d", obs.step, state.step)
         state.belief = self.engine.observe(state.belief, obs.action, image)
@@ -123,7 +127,8 @@ class WorldModelService:
         except protocol.ProtocolError as exc:
             log.error("dropped malformed episode message: %s", exc)
             return
-        state.belief, state.step, state.episode = self.engine.initial(), -1, ep.episode
+        if state.gate.on_episode(ep.episode):
+            state.belief, state.step = self.engine.initial(), -1
 
     def _on_efe(self, state: RobotState, query: zenoh.Query) -> None:
         try:
@@ -147,20 +152,25 @@ class WorldModelService:
         """
         keep = []
         for deadline, query, req, goal in state.pending:
-            fresh = state.episode is None
-            same = req.episode is None or req.episode == state.episode
+            fresh = state.gate.current is None
+            same = req.episode is None or req.episode == state.gate.current
             if not fresh and not (same and state.step >= req.min_belief_step):
                 if time.monotonic() < deadline:
                     keep.append((deadline, query, req, goal))
                 else:
                     query.reply_err(f"EfeRequest.min_belief_step: step {req.min_belief_step} of "
                                     f"episode {req.episode} never reached (belief at step "
-                                    f"{state.step} of episode {state.episode})".encode())
+                                    f"{state.step} of episode {state.gate.current})".encode())
                 continue
             t0 = time.perf_counter()
-            goal_feature = state.goal_feature if goal is None else self.engine.feature(goal)
-            epistemic, extrinsic = self.engine.efe(state.belief, req.candidates, goal_feature,
-                                                   req.M, req.N, req.seed)
+            try:
+                goal_feature = state.goal_feature if goal is None else self.engine.feature(goal)
+                epistemic, extrinsic = self.engine.efe(state.belief, req.candidates,
+                                                       goal_feature, req.M, req.N, req.seed)
+            except (ValueError, RuntimeError) as exc:  # e.g. a T_F the model cannot take
+                log.exception("EFE failed")
+                query.reply_err(f"EfeRequest: {exc}".encode())
+                continue
             reply = protocol.EfeReply(epistemic=epistemic, extrinsic=extrinsic,
                                       world_model=self.kind, belief_step=state.step,
                                       infer_ms=(time.perf_counter() - t0) * 1e3)
