@@ -1,0 +1,123 @@
+"""Milliseconds per decision (propose + EFE + select) at the cpu and paper presets, by stage.
+
+    python benchmarks/decision.py [--presets cpu paper] [--repeats 3] [--device cpu|cuda]
+                                  [--threads 0]
+
+One decision = the diffusion policy's propose (K = 10 DDIM steps, 8 candidates), the world model's
+EFE terms for the 8 candidates (M × N rollouts × T_F = 64 steps of decode + re-encode + f), and
+the selector's combination and argmin. Weights are random: the cost does not depend on them.
+FLOPs are counted with ``torch.utils.flop_counter`` on one decision; "of peak" is the fraction of
+this device's measured dense fp32 matmul rate (a 2048² matmul) the decision achieves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from aifnav import presets
+from services.policy.config import model_config
+from services.policy.registry import POLICIES
+from services.selector import efe
+from services.selector.service import SAMPLING
+from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
+from services.worldmodel.feature import FeatureEncoder
+from services.worldmodel.imagine import efe_terms
+from services.worldmodel.registry import build_world_model
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def matmul_rate(device: torch.device, n: int = 2048, repeats: int = 5) -> float:
+    """Measured dense fp32 matmul GFLOP/s (the 'peak' a decision is compared with)."""
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    a @ b
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    sync(device)
+    return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
+
+
+def build(preset: str, device: torch.device):
+    wm = build_world_model(world_model_config("mtrssm", preset)).to(device).eval()
+    fcfg = presets.apply_preset(FeatureConfig(), FEATURE_PRESETS, preset)
+    feature = FeatureEncoder(fcfg).to(device).eval()
+    policy = POLICIES["diffusion"](model_config("diffusion", preset)).to(device).eval()
+    return wm, feature, policy
+
+
+def decision(wm, feature, policy, M: int, N: int, device: torch.device, seed: int = 0):
+    """One decision's three stages; returns their times in ms."""
+    rng = np.random.default_rng(seed)
+    images = rng.integers(0, 255, (2, *presets.POLICY_HW, 3), dtype=np.uint8)
+    past = np.zeros((2, 2), np.float32)
+    times = {}
+    t0 = time.perf_counter()
+    cands = policy.propose(images, past, presets.NUM_CANDIDATES, seed=seed)  # (8, 66, 2)
+    sync(device)
+    t1 = time.perf_counter()
+    gen = torch.Generator(device=device)
+    gen.manual_seed(seed)
+    belief = wm.initial(1)
+    goal = feature(torch.rand(1, 3, *presets.WORLD_MODEL_HW, device=device))[0]
+    futures = torch.as_tensor(cands[:, 2:], device=device)
+    epi, ext = efe_terms(wm, feature, belief, futures, goal, M, N, generator=gen)
+    sync(device)
+    t2 = time.perf_counter()
+    G = efe.combine(epi.cpu().numpy(), ext.cpu().numpy(), 0, "full")
+    efe.select(G)
+    t3 = time.perf_counter()
+    times["propose"], times["efe"], times["select"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3, \
+        (t3 - t2) * 1e3
+    times["total"] = (t3 - t0) * 1e3
+    return times
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--presets", nargs="+", default=["cpu", "paper"])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--threads", type=int, default=0)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    rate = matmul_rate(device)
+    print(f"device {device} ({torch.get_num_threads()} threads), measured fp32 matmul "
+          f"{rate:.1f} GFLOP/s")
+    header = (f"{'preset':<7} {'M×N':>5} {'passes':>7} {'propose ms':>11} {'EFE ms':>9} "
+              f"{'select ms':>10} {'total ms':>9} {'GFLOP':>7} {'of peak':>8} {'fits 6.4 s':>10}")
+    print(header)
+    print("-" * len(header))
+    for preset in args.presets:
+        M, N = SAMPLING[preset]
+        with torch.inference_mode():
+            wm, feature, policy = build(preset, device)
+            decision(wm, feature, policy, M, N, device)  # warm-up
+            with FlopCounterMode(display=False) as counter:
+                decision(wm, feature, policy, M, N, device)
+            gflop = counter.get_total_flops() / 1e9
+            runs = [decision(wm, feature, policy, M, N, device, seed=i)
+                    for i in range(args.repeats)]
+        med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+        passes = presets.NUM_CANDIDATES * M * N * presets.T_F
+        frac = gflop / (med["total"] / 1e3) / rate
+        print(f"{preset:<7} {f'{M}×{N}':>5} {passes:>7} {med['propose']:>11.0f} "
+              f"{med['efe']:>9.0f} {med['select']:>10.2f} {med['total']:>9.0f} {gflop:>7.1f} "
+              f"{100 * frac:>7.1f}% {'yes' if med['total'] < 6400 else 'no':>10}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,177 @@
+"""The selector over real Zenoh against stand-in policy and world-model queryables that serve
+known candidates and known EFE terms through the real messages."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from aifnav import protocol, transport
+from services.selector import efe
+from services.selector.service import Selector, SelectorConfig
+
+T_F, C = 64, 8
+
+
+def _img(v=0):
+    return protocol.Image.from_array(np.full((24, 32, 3), v, np.uint8), "png")
+
+
+def _candidates():
+    c = np.zeros((C, 2 + T_F, 2), np.float32)
+    c[:, 2:, 0] = np.linspace(0.0, 0.3, C)[:, None]  # candidate i drives at v_i
+    return c
+
+
+class StandIns:
+    """Policy + world model queryables; extrinsic favours fast candidates, epistemic slow ones."""
+
+    def __init__(self, session):
+        self.session = session
+        self.efe_requests: list[protocol.EfeRequest] = []
+        self.decls = []
+
+    def start_policy(self):
+        def propose(q):
+            try:
+                protocol.decode(protocol.ProposeRequest, transport.payload_bytes(q))
+            except protocol.ProtocolError as exc:
+                q.reply_err(str(exc).encode())
+                return
+            q.reply(q.key_expr, protocol.ProposeReply(candidates=_candidates(),
+                                                      policy_kind="stand-in",
+                                                      infer_ms=1.0).encode())
+        self.policy = [self.session.declare_queryable(protocol.key_propose(), propose),
+                       transport.declare_alive(self.session, "tb4", "policy", "stand-in")]
+
+    def start_worldmodel(self):
+        def terms(q):
+            req = protocol.decode(protocol.EfeRequest, transport.payload_bytes(q))
+            self.efe_requests.append(req)
+            v = req.candidates[:, :, 0].mean(1, keepdims=True)  # (n, 1)
+            epi = np.repeat(2.0 - 5 * v, T_F, 1)  # high for slow candidates
+            ext = np.repeat(1.0 - 3 * v, T_F, 1)  # low for fast candidates
+            q.reply(q.key_expr, protocol.EfeReply(epistemic=epi, extrinsic=ext,
+                                                  world_model="stand-in", belief_step=0,
+                                                  infer_ms=2.0).encode())
+        self.wm = [self.session.declare_queryable(protocol.key_efe(), terms),
+                   transport.declare_alive(self.session, "tb4", "worldmodel", "stand-in")]
+
+    def stop_worldmodel(self):
+        for d in self.wm:
+            d.undeclare()
+
+
+def _wait(pred, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if (v := pred()):
+            return v
+        time.sleep(0.05)
+    raise AssertionError("timed out")
+
+
+@pytest.fixture
+def net(zenoh_pair):
+    a, b, _ = zenoh_pair
+    plans = []
+    b.declare_subscriber(protocol.key_plan(),
+                         lambda s: plans.append(protocol.decode(protocol.Plan,
+                                                                s.payload.to_bytes())))
+    stand = StandIns(b)
+    yield a, b, stand, plans
+
+
+def _report(b):
+    return transport.request(b, protocol.key_selector_plan(), protocol.Ask(),
+                             protocol.PlanReport, 3.0)
+
+
+def _obs(b, step, episode=0):
+    b.put(protocol.key_obs(), protocol.Observation(
+        episode=episode, step=step, stamp=0.0, image=_img(step), odom=protocol.Pose2D(
+            x=0, y=0, yaw=0), action=(0.1, 0.0)).encode())
+
+
+@pytest.mark.parametrize("mode, expect", [("full", None), ("only-extrinsic", C - 1),
+                                          ("only-epistemic", 0)])
+def test_decision_picks_argmin_G_and_publishes_its_first_T_a_steps(net, mode, expect):
+    a, b, stand, plans = net
+    stand.start_policy()
+    stand.start_worldmodel()
+    sel = Selector(a, SelectorConfig(mode=mode, M=2, N=3)).start()
+    try:
+        time.sleep(0.3)
+        b.put(protocol.key_goal(), protocol.Goal(image=_img(5), name="g").encode())
+        _obs(b, 0)
+        rep = _wait(lambda: (r := _report(b)).status == "ok" and r)
+        v = np.linspace(0.0, 0.3, C)
+        G = efe.combine(np.repeat((2 - 5 * v)[:, None], T_F, 1),
+                        np.repeat((1 - 3 * v)[:, None], T_F, 1), 0, mode)
+        assert rep.chosen == int(np.argmin(G)) == (expect if expect is not None else rep.chosen)
+        assert np.allclose(rep.G, G, atol=1e-5)
+        assert rep.precision == pytest.approx(efe.precision(0))
+        assert plans[0].actions.shape == (32, 2)
+        assert np.allclose(plans[0].actions, _candidates()[rep.chosen, 2:34])
+        assert rep.timings_ms["total"] > 0 and rep.policy_kind == "stand-in"
+        assert stand.efe_requests[0].M == 2 and stand.efe_requests[0].N == 3
+        assert stand.efe_requests[0].candidates.shape == (C, T_F, 2)
+        # the next decision waits until the plan's 32 steps have come back, and increments n
+        for k in range(1, 32):
+            _obs(b, k)
+        time.sleep(0.3)
+        assert len(plans) == 1
+        _obs(b, 32)
+        rep = _wait(lambda: (r := _report(b)).n == 1 and r)
+        assert rep.precision == pytest.approx(efe.precision(1)) and len(plans) == 2
+    finally:
+        sel.close()
+
+
+def test_missing_services_publish_no_plan_say_why_and_resume(net):
+    a, b, stand, plans = net
+    sel = Selector(a, SelectorConfig()).start()
+    try:
+        time.sleep(0.3)
+        _obs(b, 0)
+        rep = _wait(lambda: (r := _report(b)).status == "waiting" and r)
+        assert "policy service not alive" in rep.reason and "worldmodel" in rep.reason
+        stand.start_policy()
+        stand.start_worldmodel()
+        rep = _wait(lambda: "no goal" in (r := _report(b)).reason and r)
+        b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
+        _wait(lambda: _report(b).status == "ok")
+        assert len(plans) == 1 and not plans[0].plan_id.startswith("stop")
+        # the world model vanishes mid-plan: a zero stop plan replaces the running one
+        stand.stop_worldmodel()
+        _wait(lambda: len(plans) == 2)
+        assert plans[1].plan_id.startswith("stop") and not plans[1].actions.any()
+        assert "worldmodel service not alive" in _report(b).reason
+        stand.start_worldmodel()
+        _wait(lambda: _report(b).status == "ok" and len(plans) == 3)
+    finally:
+        sel.close()
+
+
+def test_episode_reset_clears_n_and_drops_old_observations(net):
+    a, b, stand, plans = net
+    stand.start_policy()
+    stand.start_worldmodel()
+    sel = Selector(a, SelectorConfig()).start()
+    try:
+        time.sleep(0.3)
+        b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
+        _obs(b, 0)
+        _wait(lambda: _report(b).status == "ok")
+        b.put(protocol.key_episode(), protocol.Episode(episode=3).encode())
+        _wait(lambda: _report(b).episode == 3)
+        _obs(b, 40, episode=0)  # stale: from the episode left behind
+        time.sleep(0.3)
+        assert _report(b).status == "idle"
+        _obs(b, 0, episode=3)
+        rep = _wait(lambda: (r := _report(b)).status == "ok" and r)
+        assert rep.n == 0 and rep.episode == 3 and plans[-1].episode == 3
+    finally:
+        sel.close()

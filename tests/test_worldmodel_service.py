@@ -1,0 +1,104 @@
+"""The world-model service over real Zenoh with a tiny untrained MTRSSM and f."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from aifnav import presets, protocol, transport
+from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
+from services.worldmodel.engine import Engine
+from services.worldmodel.feature import FeatureEncoder
+from services.worldmodel.registry import build_world_model
+from services.worldmodel.service import WorldModelService
+
+
+def _engine():
+    torch.manual_seed(0)
+    wm = build_world_model(world_model_config("mtrssm", "tiny"))
+    f = FeatureEncoder(presets.apply_preset(FeatureConfig(), FEATURE_PRESETS, "tiny"))
+    return Engine(wm, f, torch.device("cpu"))
+
+
+def _rgb(v):
+    rng = np.random.default_rng(v)
+    return rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+
+
+def _obs(step, episode=1, robot="tb4"):
+    return protocol.Observation(robot=robot, episode=episode, step=step, stamp=0.0,
+                                image=protocol.Image.from_array(_rgb(step), "png"),
+                                odom=protocol.Pose2D(x=0, y=0, yaw=0),
+                                action=(0.1, 0.2) if step else (0.0, 0.0))
+
+
+@pytest.fixture
+def wm_net(zenoh_pair):
+    a, b, _ = zenoh_pair
+    engine = _engine()
+    svc = WorldModelService(a, engine, ["tb4", "r2"], engine.kind).start()
+    time.sleep(0.3)
+    yield svc, engine, b
+    svc.close()
+
+
+def _efe(b, robot="tb4", timeout=10.0, **kw):
+    req = protocol.EfeRequest(candidates=np.full((3, 64, 2), 0.1, np.float32), M=2, N=2,
+                              seed=11, **kw)
+    return transport.request(b, protocol.key_efe(robot), req, protocol.EfeReply, timeout)
+
+
+def test_belief_follows_observations_and_efe_matches_the_engine(wm_net):
+    svc, engine, b = wm_net
+    b.put(protocol.key_goal(), protocol.Goal(image=protocol.Image.from_array(_rgb(99),
+                                                                             "png")).encode())
+    b.put(protocol.key_episode(), protocol.Episode(episode=1).encode())
+    for k in range(4):
+        b.put(protocol.key_obs(), _obs(k).encode())
+    rep = _efe(b, min_belief_step=3, episode=1)
+    assert rep.belief_step == 3 and rep.epistemic.shape == (3, 64) and rep.world_model == "mtrssm"
+    assert (rep.epistemic >= 0).all() and (rep.extrinsic >= 0).all() and rep.infer_ms > 0
+    # the same belief and seed computed directly give the same terms
+    state = svc.robots["tb4"]
+    epi, ext = engine.efe(state.belief, np.full((3, 64, 2), 0.1, np.float32),
+                          engine.feature(_rgb(99)), 2, 2, 11)
+    assert np.allclose(rep.epistemic, epi, atol=1e-5) and np.allclose(rep.extrinsic, ext,
+                                                                       atol=1e-5)
+
+
+def test_a_query_waits_for_the_observation_it_needs(wm_net):
+    svc, engine, b = wm_net
+    b.put(protocol.key_goal(), protocol.Goal(image=protocol.Image.from_array(_rgb(1),
+                                                                             "png")).encode())
+    b.put(protocol.key_obs(), _obs(0).encode())
+    got = {}
+    t = threading.Thread(target=lambda: got.update(r=_efe(b, min_belief_step=2, episode=1)))
+    t.start()
+    time.sleep(0.5)
+    assert "r" not in got
+    b.put(protocol.key_obs(), _obs(1).encode())
+    b.put(protocol.key_obs(), _obs(2).encode())
+    t.join(10)
+    assert got["r"].belief_step == 2
+
+
+def test_bad_requests_are_answered_with_errors_and_the_service_keeps_serving(wm_net):
+    svc, engine, b = wm_net
+    with pytest.raises(transport.RemoteError, match="no goal"):
+        _efe(b, robot="r2")
+    for junk, field in ((b"\x00", "expected a map"), (b"\xc1", "msgpack"), (msgpack.packb({"candidates": [[1, 2, 3]]}),
+                                               "candidates")):
+        replies = list(b.get(protocol.key_efe(), payload=junk, timeout=5.0))
+        assert replies[0].err is not None and field in replies[0].err.payload.to_bytes().decode()
+    b.put(protocol.key_obs(), b"junk")
+    b.put(protocol.key_goal(), b"junk")
+    b.put(protocol.key_goal("r2"), protocol.Goal(image=protocol.Image.from_array(
+        _rgb(3), "png")).encode())
+    b.put(protocol.key_obs("r2"), _obs(0, robot="r2").encode())
+    assert _efe(b, robot="r2", min_belief_step=0).belief_step == 0
+    assert svc.thread.is_alive()
