@@ -62,11 +62,13 @@ def _batch(b: int = 8, seed: int = 0):
     return imgs, torch.from_numpy(acts.astype(np.float32))
 
 
-@pytest.mark.parametrize("cls,kind", [(DiffusionPolicy, "diffusion"),
-                                      (GaussianSamplingPolicy, "gsp")])
-def test_training_steps_lower_the_loss(cls, kind):
+@pytest.mark.parametrize("cls,kind,update", [
+    (DiffusionPolicy, "diffusion", {}), (DiffusionPolicy, "diffusion", {"inpaint_past": True}),
+    (GaussianSamplingPolicy, "gsp", {}),
+    (GaussianSamplingPolicy, "gsp", {"condition_on_past": True})])
+def test_training_steps_lower_the_loss(cls, kind, update):
     torch.manual_seed(0)
-    model = cls(model_config(kind, "tiny"))
+    model = cls(model_config(kind, "tiny").model_copy(update=update))
     imgs, acts = _batch()
     model.normalizer.fit(acts.reshape(-1, 2).numpy())
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
@@ -85,9 +87,11 @@ def test_training_steps_lower_the_loss(cls, kind):
     assert after < 0.8 * before, (before, after)
 
 
-def test_same_seed_same_candidates_and_limits():
+@pytest.mark.parametrize("inpaint", [False, True])
+def test_same_seed_same_candidates_and_limits(inpaint):
     torch.manual_seed(0)
-    model = DiffusionPolicy(model_config("diffusion", "tiny")).eval()
+    cfg = model_config("diffusion", "tiny").model_copy(update={"inpaint_past": inpaint})
+    model = DiffusionPolicy(cfg).eval()
     # A wide normaliser makes raw samples exceed the limits, so clipping must act.
     model.normalizer.a_min.copy_(torch.tensor([-1.0, -3.0]))
     model.normalizer.a_max.copy_(torch.tensor([1.0, 3.0]))

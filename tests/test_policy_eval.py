@@ -59,5 +59,16 @@ def test_eval_policy_cli_writes_figure_and_table(tmp_path):
         assert (tmp_path / "ev" / f).is_file()
     text = (tmp_path / "ev" / "diversity.md").read_text()
     assert "| diffusion | clear" in text and "| gsp | mean over 3" in text
+    assert "shuffled images" in text and "minFDE" in text
     with pytest.raises(ValueError, match="frames"):
         ev.parse_frames("middle=3")
+
+
+def test_free_fraction_and_min_errors():
+    grid = np.ones((40, 40), bool)
+    grid[:, 30:] = False  # wall at x ≥ 1.5 m (res 0.05)
+    paths = np.stack([np.stack([np.linspace(0.5, 2.0, 5), np.full(5, 1.0)], -1),   # hits wall
+                      np.stack([np.full(5, 0.5), np.linspace(0.5, 1.5, 5)], -1)])  # stays free
+    assert ev.free_fraction(paths, grid, 0.05) == 0.5
+    d = ev.diversity(paths, gt=paths[1], geometry=(grid, 0.05, (2.0, 2.0)), steps=4)
+    assert d["min_ade_m"] == 0.0 and d["min_fde_m"] == 0.0 and d["free_frac"] == 0.5

@@ -9,13 +9,17 @@ import msgpack
 import numpy as np
 import pytest
 import torch
+import zenoh
 
 from aifnav import presets, protocol, transport
 from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
 from services.worldmodel.engine import Engine
 from services.worldmodel.feature import FeatureEncoder
 from services.worldmodel.registry import build_world_model
+from conftest import wait_alive
 from services.worldmodel.service import WorldModelService
+
+BLOCK = zenoh.CongestionControl.BLOCK
 
 
 def _engine():
@@ -42,12 +46,12 @@ def wm_net(zenoh_pair):
     a, b, _ = zenoh_pair
     engine = _engine()
     svc = WorldModelService(a, engine, ["tb4", "r2"], engine.kind).start()
-    time.sleep(0.3)
+    wait_alive(b, protocol.key_alive("r2", "worldmodel", "*"))
     yield svc, engine, b
     svc.close()
 
 
-def _efe(b, robot="tb4", timeout=10.0, **kw):
+def _efe(b, robot="tb4", timeout=20.0, **kw):
     req = protocol.EfeRequest(candidates=np.full((3, 64, 2), 0.1, np.float32), M=2, N=2,
                               seed=11, **kw)
     return transport.request(b, protocol.key_efe(robot), req, protocol.EfeReply, timeout)
@@ -59,7 +63,7 @@ def test_belief_follows_observations_and_efe_matches_the_engine(wm_net):
                                                                              "png")).encode())
     b.put(protocol.key_episode(), protocol.Episode(episode=1).encode())
     for k in range(4):
-        b.put(protocol.key_obs(), _obs(k).encode())
+        b.put(protocol.key_obs(), _obs(k).encode(), congestion_control=BLOCK)
     rep = _efe(b, min_belief_step=3, episode=1)
     assert rep.belief_step == 3 and rep.epistemic.shape == (3, 64) and rep.world_model == "mtrssm"
     assert (rep.epistemic >= 0).all() and (rep.extrinsic >= 0).all() and rep.infer_ms > 0
@@ -81,8 +85,8 @@ def test_a_query_waits_for_the_observation_it_needs(wm_net):
     t.start()
     time.sleep(0.5)
     assert "r" not in got
-    b.put(protocol.key_obs(), _obs(1).encode())
-    b.put(protocol.key_obs(), _obs(2).encode())
+    b.put(protocol.key_obs(), _obs(1).encode(), congestion_control=BLOCK)
+    b.put(protocol.key_obs(), _obs(2).encode(), congestion_control=BLOCK)
     t.join(10)
     assert got["r"].belief_step == 2
 

@@ -46,13 +46,51 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 # --------------------------------------------------------------------------- metrics
 
 
-def diversity(paths: np.ndarray) -> dict[str, float]:
-    """paths (C, T + 1, 2) → end-point spread and mean path length (m)."""
+def diversity(paths: np.ndarray, gt: np.ndarray | None = None, geometry=None,
+              steps: int = 32) -> dict[str, float]:
+    """paths (C, T + 1, 2) → end-point spread and mean path length (m); with the operator's path
+    ``gt`` (T + 1, 2) also best-of-C average / final displacement (minADE, minFDE); with the free
+    grid, the fraction of candidates whose first ``steps`` (T_a) poses stay on free floor."""
     ends = paths[:, -1]
     pair = [float(np.linalg.norm(a - b)) for a, b in combinations(ends, 2)]
-    return {"pairwise_m": float(np.mean(pair)) if pair else 0.0,
-            "std_m": float(np.sqrt(np.trace(np.cov(ends.T)))) if len(ends) > 1 else 0.0,
-            "length_m": float(np.linalg.norm(np.diff(paths, axis=1), axis=-1).sum(1).mean())}
+    out = {"pairwise_m": float(np.mean(pair)) if pair else 0.0,
+           "std_m": float(np.sqrt(np.trace(np.cov(ends.T)))) if len(ends) > 1 else 0.0,
+           "length_m": float(np.linalg.norm(np.diff(paths, axis=1), axis=-1).sum(1).mean())}
+    if gt is not None:
+        err = np.linalg.norm(paths - gt[None], axis=-1)  # (C, T + 1)
+        out["min_ade_m"] = float(err.mean(1).min())
+        out["min_fde_m"] = float(err[:, -1].min())
+    if geometry is not None:
+        out["free_frac"] = free_fraction(paths[:, : steps + 1], *geometry[:2])
+    return out
+
+
+def free_fraction(paths: np.ndarray, grid: np.ndarray, res: float) -> float:
+    """Fraction of paths (C, T, 2) whose every pose is on free floor (footprint clear)."""
+    i = np.floor(paths[..., 0] / res).astype(int)
+    j = np.floor(paths[..., 1] / res).astype(int)
+    inside = (i >= 0) & (i < grid.shape[1]) & (j >= 0) & (j < grid.shape[0])
+    free = np.zeros(i.shape, bool)
+    free[inside] = grid[j[inside], i[inside]]
+    return float(free.all(1).mean())
+
+
+def image_use(model, ds, episodes: list[int], seed: int = 0) -> dict[str, float]:
+    """Held-out training loss with the true images vs. images shuffled across samples: equal losses
+    mean the policy ignores the camera."""
+    import torch
+
+    from services.policy.train import PolicySamples
+
+    samples = PolicySamples(ds, episodes, model.cfg)
+    imgs, acts = samples.batch(np.arange(len(samples)), np.random.default_rng(seed))
+    imgs, acts = torch.from_numpy(imgs), torch.from_numpy(acts)
+    perm = torch.from_numpy(np.random.default_rng(seed + 1).permutation(len(imgs)))
+    with torch.no_grad():
+        def loss(x):
+            return float(np.mean([float(model.loss(x, acts, torch.Generator().manual_seed(s)))
+                                  for s in range(3)]))
+        return {"loss_true_images": loss(imgs), "loss_shuffled_images": loss(imgs[perm])}
 
 
 # --------------------------------------------------------------------------- scene choice
@@ -166,7 +204,8 @@ def draw(out: Path, ds, scenes: dict[str, int], results: dict, geometry, hw) -> 
                      width=0.03, color="r", zorder=5)
             ax.set_aspect("equal")
             d = res["diversity"]
-            ax.set_title(f"{kind}: spread {d['pairwise_m']:.2f} m", fontsize=9)
+            free = f", {100 * d['free_frac']:.0f}% stay free" if "free_frac" in d else ""
+            ax.set_title(f"{kind}: end-point spread {d['pairwise_m']:.2f} m{free}", fontsize=9)
             if c == 0:
                 ax.legend(loc="lower left", fontsize=7)
     fig.tight_layout()
@@ -178,7 +217,7 @@ def draw(out: Path, ds, scenes: dict[str, int], results: dict, geometry, hw) -> 
 
 
 def evaluate(ds, policies: dict, frames: np.ndarray, scenes: dict[str, int], num: int,
-             diversity_frames: int, seed: int, hw) -> tuple[dict, dict]:
+             diversity_frames: int, seed: int, hw, geometry=None) -> tuple[dict, dict]:
     from services.policy.actions import integrate_unicycle
 
     imgs_all = ds.frames(hw)
@@ -200,32 +239,42 @@ def evaluate(ds, policies: dict, frames: np.ndarray, scenes: dict[str, int], num
             paths = integrate_unicycle(cand[:, 2:], pose=pose)
             gt = integrate_unicycle(ds.actions[t:t + cand.shape[1] - 2], pose=pose)
             results[kind][name] = {"frame": t, "paths": paths, "gt_path": gt, "start": pose,
-                                   "diversity": diversity(paths), "candidates": cand}
+                                   "diversity": diversity(paths, gt, geometry),
+                                   "candidates": cand}
     rng = np.random.default_rng(seed)
     sample = rng.choice(frames, size=min(diversity_frames, len(frames)), replace=False)
     overall = {}
     for kind, policy in policies.items():
-        rows = [diversity(integrate_unicycle(propose(policy, int(t), seed + i)[:, 2:]))
-                for i, t in enumerate(sample)]
+        rows = []
+        for i, t in enumerate(sample):
+            cand, pose = propose(policy, int(t), seed + i), start_pose(int(t))
+            gt = integrate_unicycle(ds.actions[t:t + cand.shape[1] - 2], pose=pose)
+            rows.append(diversity(integrate_unicycle(cand[:, 2:], pose=pose), gt, geometry))
         overall[kind] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
-    gt_rows = [diversity(integrate_unicycle(ds.actions[None, t:t + 64])) for t in sample]
-    overall["operator"] = {"length_m": float(np.mean([r["length_m"] for r in gt_rows]))}
+    gt_rows = [diversity(integrate_unicycle(ds.actions[None, t:t + 64], pose=start_pose(int(t))),
+                         None, geometry) for t in sample]
+    overall["operator"] = {k: float(np.mean([r[k] for r in gt_rows])) for k in gt_rows[0]}
     return results, overall
 
 
 def table(results: dict, overall: dict, n_frames: int) -> str:
-    lines = ["| policy | scene | end-point mean pairwise distance (m) | end-point spread "
-             "√tr cov (m) | mean path length (m) |", "|---|---|---|---|---|"]
+    cols = [("pairwise_m", "end-point mean pairwise dist. (m)"),
+            ("std_m", "end-point spread √tr cov (m)"), ("length_m", "path length (m)"),
+            ("min_ade_m", "minADE vs operator (m)"), ("min_fde_m", "minFDE vs operator (m)"),
+            ("free_frac", "on free floor for T_a")]
+    have = [c for c in cols if any(c[0] in overall[k] for k in results)]
+
+    def cells(d: dict) -> str:
+        return " | ".join(f"{d[c]:.3f}" if c in d else "–" for c, _ in have)
+
+    lines = ["| policy | scene | " + " | ".join(t for _, t in have) + " |",
+             "|---|---|" + "---|" * len(have)]
     for kind, per in results.items():
         for name, r in per.items():
-            d = r["diversity"]
-            lines.append(f"| {kind} | {name} (frame {r['frame']}) | {d['pairwise_m']:.3f} | "
-                         f"{d['std_m']:.3f} | {d['length_m']:.3f} |")
-        o = overall[kind]
-        lines.append(f"| {kind} | mean over {n_frames} held-out frames | {o['pairwise_m']:.3f} | "
-                     f"{o['std_m']:.3f} | {o['length_m']:.3f} |")
-    lines.append(f"| operator | mean over {n_frames} held-out frames | – | – | "
-                 f"{overall['operator']['length_m']:.3f} |")
+            lines.append(f"| {kind} | {name} (frame {r['frame']}) | {cells(r['diversity'])} |")
+        lines.append(f"| {kind} | mean over {n_frames} held-out frames | {cells(overall[kind])} |")
+    op = {k: v for k, v in overall["operator"].items() if k not in ("pairwise_m", "std_m")}
+    lines.append(f"| operator | mean over {n_frames} held-out frames | {cells(op)} |")
     return "\n".join(lines)
 
 
@@ -254,11 +303,16 @@ def run(args: argparse.Namespace) -> int:
     scenes.update(parse_frames(args.frames))
     log.info("scenes: %s", scenes)
     results, overall = evaluate(ds, policies, frames, scenes, args.num_candidates,
-                                args.diversity_frames, args.seed, hw)
+                                args.diversity_frames, args.seed, hw, geometry)
+    uses = {k: image_use(p, ds, held, args.seed) for k, p in policies.items()}
     draw(out, ds, scenes, results, geometry, hw)
     text = table(results, overall, min(args.diversity_frames, len(frames)))
+    text += "\n\n| policy | held-out loss, true images | held-out loss, shuffled images |\n"
+    text += "|---|---|---|\n" + "\n".join(
+        f"| {k} | {u['loss_true_images']:.4f} | {u['loss_shuffled_images']:.4f} |"
+        for k, u in uses.items())
     (out / "diversity.md").write_text(text + "\n")
-    summary = {"scenes": scenes, "overall": overall,
+    summary = {"scenes": scenes, "overall": overall, "image_use": uses,
                "per_scene": {k: {n: r["diversity"] for n, r in per.items()}
                              for k, per in results.items()},
                "checkpoints": {"diffusion": args.checkpoint, "gsp": args.gsp}}

@@ -93,8 +93,10 @@ class DiffusionConfig(ObsEncoderFields):
     beta_end: float = 2e-2
     clip_sample: bool = True  # clip the predicted a_0 to the normalised range [-1, 1]
     eta: float = Field(default=0.0, ge=0.0, le=1.0)  # DDIM stochasticity (0: deterministic)
-    # Keep the known a_{t-2}, a_{t-1} by inpainting them at every reverse step (see diffusion.py).
-    inpaint_past: bool = True
+    # False (the paper's eq. seq): a_{t-2}, a_{t-1} are generated with the future, conditioned on
+    # the images only. True: they are inpainted as known values (see diffusion.py) — measured to
+    # let the model ignore the images entirely at the cpu preset, so not the default.
+    inpaint_past: bool = False
 
     @model_validator(mode="after")
     def _check_unet(self):
@@ -124,6 +126,8 @@ class DiffusionConfig(ObsEncoderFields):
 class GSPConfig(ObsEncoderFields):
     kind: Literal["gsp"] = "gsp"
     hidden: tuple[int, ...] = (1024, 1024)
+    # The paper's GSP sees the images only; True also feeds it the two past actions.
+    condition_on_past: bool = False
     min_logvar: float = -10.0
     max_logvar: float = 2.0
 

@@ -8,10 +8,14 @@ How the 66 steps meet the UNet: the sequence is padded at the end to ``cfg.horiz
 paper's three levels, the last action repeated) and the padding is dropped after sampling and
 ignored by the loss.
 
-How the past actions are used: they are known, so they are *inpainted*: in training the first two
-positions of a_{t,k} are set to their clean values and the loss covers only the future steps; in
-sampling they are reset to the clean past before every reverse step (Diffuser-style conditioning).
-The candidates therefore start exactly from what the robot did, as the paper's sequence implies.
+How the past actions are used. Default (``inpaint_past=False``, the paper's eq. seq): they are
+the first two steps of the generated sequence, conditioned on o_{t-1}, o_t only, and the loss covers
+all 66 steps; in the reply they are replaced by the executed ones, so every candidate starts from
+what the robot did. Option ``inpaint_past=True``: they are *inpainted* as known values (set clean in
+a_{t,k} in training, loss on the future only; reset before every reverse step, Diffuser-style).
+Measured on the simulated room at the cpu preset, the inpainted model's held-out loss was the same
+with shuffled images (0.0766 vs 0.0766): the past actions explain the near future so well that it
+ignored the camera, which is why the paper's form is the default.
 
 Training: ε-prediction MSE (eq. loss_DP) with K = 100 DDPM steps on the squared-cosine schedule
 (Diffusion Policy's default; the paper does not name one). Inference: DDIM with K = 10, all

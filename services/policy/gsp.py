@@ -1,10 +1,11 @@
 """Gaussian sampling policy (GSP), the paper's policy ablation (Section IV-I, "Gaussian Sampling
 Policy"): the diffusion policy's observation encoder, then an MLP giving the mean and the
 log-variance of the T_F future velocities; candidates are samples of that diagonal Gaussian.
+With ``condition_on_past`` the MLP also sees the two past actions (off by default, as in the paper).
 
 Trained by the Gaussian negative log-likelihood of the normalised future actions,
-NLL = ½ [log σ² + (a − μ)² / σ²] averaged over steps and dimensions. The MLP also sees the two
-past actions (normalised), the same information the diffusion policy is conditioned on.
+NLL = ½ [log σ² + (a − μ)² / σ²] averaged over steps and dimensions. The two past actions of a
+candidate are the executed ones.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ class GaussianSamplingPolicy(nn.Module):
         del noise_draws  # a diffusion-training knob; the trainer passes it to every kind
         self.cfg = cfg
         self.encoder = ObsEncoder(cfg)
-        dims = [cfg.cond_dim + 2 * cfg.past_steps, *cfg.hidden]
+        dims = [cfg.cond_dim + (2 * cfg.past_steps if cfg.condition_on_past else 0), *cfg.hidden]
         layers: list[nn.Module] = []
         for a, b in zip(dims[:-1], dims[1:], strict=True):
             layers += [nn.Linear(a, b), nn.Mish()]
@@ -44,7 +45,9 @@ class GaussianSamplingPolicy(nn.Module):
 
     def forward(self, images: torch.Tensor, past: torch.Tensor):
         """images (B, 2, H, W, 3) uint8, past (B, 2, 2) normalised → μ, log σ² (B, T_F, 2)."""
-        h = torch.cat([self.encoder(images), past.flatten(1)], -1)
+        h = self.encoder(images)
+        if self.cfg.condition_on_past:
+            h = torch.cat([h, past.flatten(1)], -1)
         mean, raw = self.mlp(h).reshape(-1, 2, self.cfg.future_steps, 2).unbind(1)
         # Bounded log-variance keeps the NLL finite without clamping away the gradient.
         lo, hi = self.cfg.min_logvar, self.cfg.max_logvar

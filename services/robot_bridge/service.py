@@ -68,7 +68,11 @@ class Bridge:
         self._decls: list = []
         self._threads: list[threading.Thread] = []
         r = cfg.robot
-        self.pub_obs = session.declare_publisher(protocol.key_obs(r))
+        # Every observation must reach the belief (lockstep evaluation depends on it), so the
+        # stream blocks rather than drops under congestion; at 5 Hz that never stalls the robot.
+        self.pub_obs = session.declare_publisher(
+            protocol.key_obs(r), congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE)
         self._decls += [
             self.pub_obs,
             session.declare_subscriber(protocol.key_plan(r), self._on_plan),

@@ -69,7 +69,9 @@ class Selector:
                                           mode=cfg.mode)
         self.history: list[protocol.PlanReport] = []
         r = cfg.robot
-        self.pub_plan = session.declare_publisher(protocol.key_plan(r))
+        self.pub_plan = session.declare_publisher(
+            protocol.key_plan(r), congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE)
         self.pub_goal = session.declare_publisher(protocol.key_goal(r))
         self._decls = [
             self.pub_plan,

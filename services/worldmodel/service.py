@@ -175,6 +175,8 @@ class WorldModelService:
                                       world_model=self.kind, belief_step=state.step,
                                       infer_ms=(time.perf_counter() - t0) * 1e3)
             query.reply(query.key_expr, reply.encode())
+            log.debug("EFE of %d candidates × %d × %d in %.0f ms", len(req.candidates), req.M,
+                      req.N, reply.infer_ms)
         state.pending = keep
 
 
