@@ -139,7 +139,8 @@ NDArray = Annotated[
 
 
 def _check_shape(field: str, arr: np.ndarray, shape: tuple[int | None, ...]) -> np.ndarray:
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+    if arr.ndim != len(shape) or any(s is not None and s != a
+                                          for s, a in zip(shape, arr.shape, strict=True)):
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{field} must have shape {want}, got {tuple(arr.shape)}")
     if not np.issubdtype(arr.dtype, np.number):
@@ -386,7 +387,8 @@ def decode(cls: type[M], payload: bytes | bytearray | memoryview | None) -> M:
     try:
         raw = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False)
     except Exception as exc:  # noqa: BLE001 - msgpack raises many types for garbage
-        raise ProtocolError(f"{cls.__name__}: payload is not msgpack ({type(exc).__name__}: {exc})") from exc
+        raise ProtocolError(f"{cls.__name__}: payload is not msgpack "
+                            f"({type(exc).__name__}: {exc})") from exc
     if not isinstance(raw, dict):
         raise ProtocolError(f"{cls.__name__}: expected a map, got {type(raw).__name__}")
     version = raw.get("schema_version", SCHEMA_VERSION)

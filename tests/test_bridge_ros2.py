@@ -43,7 +43,8 @@ class FakeTurtleBot:
             self.stop.wait(1 / 15)
 
     def bump(self, on: bool) -> None:
-        self.session.put(protocol.ROS_HAZARD, ros_msgs.encode_hazards([ros_msgs.BUMP] if on else []))
+        hazards = [ros_msgs.BUMP] if on else []
+        self.session.put(protocol.ROS_HAZARD, ros_msgs.encode_hazards(hazards))
 
     def commands_since(self, t0: float):
         with self.lock:

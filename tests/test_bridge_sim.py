@@ -9,7 +9,6 @@ import time
 import msgpack
 import numpy as np
 import pytest
-import zenoh
 
 from aifnav import protocol, transport
 from services.robot_bridge.service import Bridge, BridgeConfig

@@ -7,11 +7,11 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from e2e_util import tiny_models
 
 from aifnav import transport
 from aifnav.stack import Stack, StackSpec
 from services.client.service import Client
-from e2e_util import tiny_models
 
 START = (2.8, 1.2, 0.0)
 

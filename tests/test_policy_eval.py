@@ -59,7 +59,7 @@ def test_eval_policy_cli_writes_figure_and_table(tmp_path):
         assert (tmp_path / "ev" / f).is_file()
     text = (tmp_path / "ev" / "diversity.md").read_text()
     assert "| diffusion | clear" in text and "| gsp | mean over 3" in text
-    assert "shuffled images" in text and "minFDE" in text
+    assert "another frame" in text and "minFDE" in text
     with pytest.raises(ValueError, match="frames"):
         ev.parse_frames("middle=3")
 

@@ -132,3 +132,14 @@ def test_lr_schedule_warmup_cosine_and_time_limit():
     assert lr_at(110, cfg, 110) == pytest.approx(0.0)
     assert lr_at(20, cfg, 110, time_frac=1.0) == pytest.approx(0.0)  # out of time: annealed
     assert lr_at(20, cfg, 110, time_frac=0.5) == pytest.approx(0.5)
+
+
+def test_init_encoder_from_gsp(tiny_data, tmp_path):
+    train("gsp", tiny_data, tmp_path / "gsp", preset="tiny", epochs=1, progress=False)
+    train("diffusion", tiny_data, tmp_path / "dp", preset="tiny", epochs=1, progress=False,
+          init_encoder=tmp_path / "gsp")
+    assert checkpoint.read_meta(tmp_path / "dp")["init_encoder"] == str(tmp_path / "gsp")
+    _, g = checkpoint.load_state(tmp_path / "gsp", "ema")
+    _, d = checkpoint.load_state(tmp_path / "dp", "model")
+    w = "encoder.cnn.0.weight"
+    assert (d[w] - g[w]).abs().max() < 5e-3  # one Adam step (lr 1e-3) away from the GSP's

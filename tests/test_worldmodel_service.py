@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 import zenoh
+from conftest import wait_alive
 
 from aifnav import presets, protocol, transport
 from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
 from services.worldmodel.engine import Engine
 from services.worldmodel.feature import FeatureEncoder
 from services.worldmodel.registry import build_world_model
-from conftest import wait_alive
 from services.worldmodel.service import WorldModelService
 
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -95,8 +95,9 @@ def test_bad_requests_are_answered_with_errors_and_the_service_keeps_serving(wm_
     svc, engine, b = wm_net
     with pytest.raises(transport.RemoteError, match="no goal"):
         _efe(b, robot="r2")
-    for junk, field in ((b"\x00", "expected a map"), (b"\xc1", "msgpack"), (msgpack.packb({"candidates": [[1, 2, 3]]}),
-                                               "candidates")):
+    junks = ((b"\x00", "expected a map"), (b"\xc1", "msgpack"),
+             (msgpack.packb({"candidates": [[1, 2, 3]]}), "candidates"))
+    for junk, field in junks:
         replies = list(b.get(protocol.key_efe(), payload=junk, timeout=5.0))
         assert replies[0].err is not None and field in replies[0].err.payload.to_bytes().decode()
     b.put(protocol.key_obs(), b"junk")

@@ -161,7 +161,8 @@ def pca3(x):
 
 
 def plot_pca(path: Path, panels: list[tuple[str, object]], loop, title: str) -> dict:
-    """3-D PCA panels; per panel the loop's roughness = mean step / spread (lower: smoother)."""
+    """3-D PCA panels. Per panel: roughness = mean step along the loop / spread of all points
+    (lower: smoother), closure = |end − start| of the loop / spread (lower: closes)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -175,13 +176,16 @@ def plot_pca(path: Path, panels: list[tuple[str, object]], loop, title: str) -> 
         y, expl = pca3(x)
         ax = fig.add_subplot(1, len(panels), k + 1, projection="3d")
         sub = np.random.default_rng(0).choice(len(y), min(len(y), 6000), replace=False)
-        ax.scatter(*y[sub].T, s=1, c="0.8", alpha=0.3, linewidths=0)
+        ax.scatter(*y[sub].T, s=1.5, c="0.55", alpha=0.35, linewidths=0)
         ax.scatter(*y[s:e].T, s=4, c=np.linspace(0, 1, e - s), cmap="cool")
         ax.plot(*y[s:e].T, lw=0.6, c="0.3")
-        rough = float(np.linalg.norm(np.diff(y[s:e], axis=0), axis=1).mean()
-                      / np.sqrt(y.var(0).sum()))
-        stats[name] = {"explained_3pc": expl, "loop_roughness": rough}
-        ax.set_title(f"{name}  (3 PCs {expl:.0%}, roughness {rough:.3f})", fontsize=9)
+        spread = np.sqrt(y.var(0).sum())
+        rough = float(np.linalg.norm(np.diff(y[s:e], axis=0), axis=1).mean() / spread)
+        # closure: how far the end of the loop lands from its start (the robot did return)
+        closure = float(np.linalg.norm(y[e - 1] - y[s]) / spread)
+        stats[name] = {"explained_3pc": expl, "loop_roughness": rough, "loop_closure": closure}
+        ax.set_title(f"{name}\n3 PCs {expl:.0%}, roughness {rough:.3f}, closure {closure:.2f}",
+                     fontsize=9)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

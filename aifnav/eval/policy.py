@@ -75,22 +75,26 @@ def free_fraction(paths: np.ndarray, grid: np.ndarray, res: float) -> float:
     return float(free.all(1).mean())
 
 
-def image_use(model, ds, episodes: list[int], seed: int = 0) -> dict[str, float]:
-    """Held-out training loss with the true images vs. images shuffled across samples: equal losses
-    mean the policy ignores the camera."""
-    import torch
+def image_use(policy, ds, frames: np.ndarray, hw, num: int, n_frames: int = 60,
+              seed: int = 0) -> dict[str, float]:
+    """Does the camera matter? Best-of-``num`` ADE to the operator's path with the true image pair
+    vs. the pair of another random held-out frame (same past actions). Equal values mean the
+    candidates ignore the images. (A loss gap would understate this for ε-prediction, whose loss
+    barely depends on the condition at high noise.)"""
+    from services.policy.actions import integrate_unicycle
 
-    from services.policy.train import PolicySamples
-
-    samples = PolicySamples(ds, episodes, model.cfg)
-    imgs, acts = samples.batch(np.arange(len(samples)), np.random.default_rng(seed))
-    imgs, acts = torch.from_numpy(imgs), torch.from_numpy(acts)
-    perm = torch.from_numpy(np.random.default_rng(seed + 1).permutation(len(imgs)))
-    with torch.no_grad():
-        def loss(x):
-            return float(np.mean([float(model.loss(x, acts, torch.Generator().manual_seed(s)))
-                                  for s in range(3)]))
-        return {"loss_true_images": loss(imgs), "loss_shuffled_images": loss(imgs[perm])}
+    imgs_all = ds.frames(hw)
+    rng = np.random.default_rng(seed)
+    ts = rng.choice(frames, size=min(n_frames, len(frames)), replace=False)
+    res: dict[str, list[float]] = {"min_ade_true_images_m": [], "min_ade_other_images_m": []}
+    for i, (t, o) in enumerate(zip(ts, rng.permutation(ts), strict=True)):
+        gt = integrate_unicycle(ds.actions[t:t + 64])
+        for key, src in (("min_ade_true_images_m", t), ("min_ade_other_images_m", o)):
+            cand = policy.propose(list(imgs_all[[src - 1, src]]), ds.actions[[t - 2, t - 1]], num,
+                                  seed=seed + i)
+            paths = integrate_unicycle(cand[:, 2:])
+            res[key].append(float(np.linalg.norm(paths - gt[None], axis=-1).mean(1).min()))
+    return {k: float(np.mean(v)) for k, v in res.items()}
 
 
 # --------------------------------------------------------------------------- scene choice
@@ -304,13 +308,14 @@ def run(args: argparse.Namespace) -> int:
     log.info("scenes: %s", scenes)
     results, overall = evaluate(ds, policies, frames, scenes, args.num_candidates,
                                 args.diversity_frames, args.seed, hw, geometry)
-    uses = {k: image_use(p, ds, held, args.seed) for k, p in policies.items()}
+    uses = {k: image_use(p, ds, frames, hw, args.num_candidates, seed=args.seed)
+            for k, p in policies.items()}
     draw(out, ds, scenes, results, geometry, hw)
     text = table(results, overall, min(args.diversity_frames, len(frames)))
-    text += "\n\n| policy | held-out loss, true images | held-out loss, shuffled images |\n"
-    text += "|---|---|---|\n" + "\n".join(
-        f"| {k} | {u['loss_true_images']:.4f} | {u['loss_shuffled_images']:.4f} |"
-        for k, u in uses.items())
+    text += ("\n\nImage use: best-of-candidates ADE to the operator's 64-step path (m)\n\n"
+             "| policy | true image pair | another frame's image pair |\n|---|---|---|\n")
+    text += "\n".join(f"| {k} | {u['min_ade_true_images_m']:.3f} | "
+                      f"{u['min_ade_other_images_m']:.3f} |" for k, u in uses.items())
     (out / "diversity.md").write_text(text + "\n")
     summary = {"scenes": scenes, "overall": overall, "image_use": uses,
                "per_scene": {k: {n: r["diversity"] for n, r in per.items()}

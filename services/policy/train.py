@@ -34,6 +34,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=PRESET_NAMES, default="cpu")
     parser.add_argument("--out", required=True, help="checkpoint directory")
     parser.add_argument("--resume", action="store_true", help="continue from --out")
+    parser.add_argument("--init-encoder", default=None, metavar="CKPT",
+                        help="start the observation encoder from this policy checkpoint's "
+                             "(e.g. a trained GSP); it is still trained end to end")
     parser.add_argument("--state-dir", default=None,
                         help="where raw weights + optimizer (resume state) go; default --out")
     parser.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
@@ -165,7 +168,8 @@ def plot_losses(csv_path: Path, png_path: Path, title: str) -> None:
 
 def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", resume: bool = False,
           epochs: int | None = None, max_minutes: float | None = None, device: str = "cpu",
-          progress: bool = True, state_dir: str | Path | None = None) -> dict:
+          progress: bool = True, state_dir: str | Path | None = None,
+          init_encoder: str | Path | None = None) -> dict:
     """Train and checkpoint; returns {"step", "epoch", "train_loss", "val_loss"}."""
     import torch
     from tqdm import tqdm
@@ -216,6 +220,11 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
         log.info("resumed %s at step %d, epoch %d", out, step, epoch0)
     else:
         model.normalizer.fit(train_s.training_actions())
+        if init_encoder:
+            _, src = checkpoint.load_state(init_encoder, "ema")
+            enc = {k[len("encoder."):]: v for k, v in src.items() if k.startswith("encoder.")}
+            model.encoder.load_state_dict(enc)
+            log.info("observation encoder initialised from %s", init_encoder)
         ema = checkpoint.EMA(model, tcfg.ema_power, tcfg.ema_max_decay)
         out.mkdir(parents=True, exist_ok=True)
     log.info("%s (%s preset): %d parameters, normaliser %s", kind, preset,
@@ -236,7 +245,8 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
     def save(ep: int) -> None:
         checkpoint.save(out, model, tcfg, ema, opt, step=step, epoch=ep, state_dir=state_dir,
                         extra={"preset": preset, "val_loss": val_loss, "train_loss": train_loss,
-                               "data": str(data), "elapsed_s": time.time() - t_start})
+                               "data": str(data), "elapsed_s": time.time() - t_start,
+                               "init_encoder": str(init_encoder) if init_encoder else None})
         plot_losses(csv_path, png_path, f"{kind} ({preset})")
 
     bar = tqdm(total=total, initial=step, desc=f"train {kind}", unit="step",
@@ -294,6 +304,7 @@ def run(args: argparse.Namespace) -> int:
 
     with logging_redirect_tqdm():  # log lines above the progress bar, not glued to it
         result = train(args.kind, args.data, args.out, args.preset, args.resume, args.epochs,
-                       args.max_minutes, args.device, state_dir=args.state_dir)
+                       args.max_minutes, args.device, state_dir=args.state_dir,
+                       init_encoder=args.init_encoder)
     log.info("done: %s", result)
     return 0
