@@ -43,7 +43,7 @@ METHODS: dict[str, StackSpec] = {
     "only-epistemic": StackSpec(mode="only-epistemic"),
     "rssm": StackSpec(world_model="rssm"),
     "gsp": StackSpec(policy="gsp"),
-    "cem": StackSpec(policy="cem"),
+    "cem": StackSpec(policy="cem", extra={"selector": ["--propose-timeout", "900"]}),
 }
 
 

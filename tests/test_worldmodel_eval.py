@@ -32,13 +32,16 @@ def test_eval_imagine_cli(tmp_path):
         cks.append(str(out))
     res = tmp_path / "res"
     args = argparse.Namespace(data=str(data), checkpoints=cks, out=str(res), observe=5,
-                              imagine=10, stride=40, seed=0, no_pca=False, threads=1)
+                              imagine=10, stride=40, seed=0, no_pca=False, threads=1,
+                              ablate_higher=True)
     assert imagine.run(args) == 0
     table = (res / "table1.md").read_text()
     assert "| mtrssm |" in table and "| rssm |" in table
     js = json.loads((res / "table1.json").read_text())
     assert "| (hold last observed frame) |" in table
-    for row in js["rows"][:2]:
+    assert "| mtrssm (z^h swapped between sequences) |" in table
+    assert "| rssm (z^h swapped" not in table  # one level: nothing to swap
+    for row in js["rows"][:3]:
         assert 0 < row["parameters"] and -1 <= row["imag_ssim"] <= 1 and row["imag_psnr"] > 0
     for name in ("strip.png", "ssim_vs_horizon.png", "pca_mtrssm.png", "pca_rssm.png"):
         assert (res / name).is_file(), name

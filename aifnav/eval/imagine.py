@@ -38,13 +38,21 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-pca", action="store_true", help="skip Fig. 11")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--ablate-higher", action="store_true",
+                        help="extra row per MTRSSM: z^h swapped between sequences while imagining")
 
 
 # ------------------------------------------------------------------ rollouts
 
 
-def rollout(model, frames, actions, starts, observe: int, imagine: int, seed: int):
-    """Real, reconstructed and imagined frames: (S, observe+imagine, H, W, 3) float arrays."""
+def rollout(model, frames, actions, starts, observe: int, imagine: int, seed: int,
+            swap_higher: bool = False):
+    """Real, reconstructed and imagined frames: (S, observe+imagine, H, W, 3) float arrays.
+
+    ``swap_higher``: after every imagined step give each sequence the higher-level state z^h
+    (and u^h) of the next sequence — an ablation that shows whether z^h carries information
+    about *this* sequence that imagination uses.
+    """
     import numpy as np
     import torch
 
@@ -61,6 +69,9 @@ def rollout(model, frames, actions, starts, observe: int, imagine: int, seed: in
                 b, _ = model.observe(b, acts[:, t], images[:, t], g)
             else:
                 b = model.imagine(b, acts[:, t], g)
+                if swap_higher:
+                    b = b._replace(d_h=b.d_h.roll(1, 0), s_h=b.s_h.roll(1, 0),
+                                   u_h=b.u_h.roll(1, 0))
             out.append(model.decode(b).clamp(0, 1))
     pred = torch.stack(out, 1).permute(0, 1, 3, 4, 2).numpy()
     real = images.permute(0, 1, 3, 4, 2).numpy()
@@ -271,6 +282,12 @@ def run(args: argparse.Namespace) -> int:
         rows.append(row)
         curves[name] = ssim.mean(0)
         strips[name] = pred[0]
+        if args.ablate_higher and model.initial(1).d_h.shape[1]:
+            _, pred_x = rollout(model, frames, ds.actions, starts, args.observe, args.imagine,
+                                args.seed, swap_higher=True)
+            ssim_x, psnr_x = frame_metrics(real, pred_x)
+            rows.append({**row, "model": f"{name} (z^h swapped between sequences)",
+                         "imag_ssim": ssim_x[:, o:].mean(1), "imag_psnr": psnr_x[:, o:].mean(1)})
         real0 = real[0]
         log.info("%s: imag SSIM %.3f (%.0f s)", name, row["imag_ssim"].mean(),
                  time.perf_counter() - t0)

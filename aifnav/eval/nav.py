@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import time
 from pathlib import Path
 
@@ -139,6 +140,10 @@ def plot_trial(result, out: Path) -> None:
     plt.close(fig)
 
 
+def _interrupt(*_) -> None:
+    raise KeyboardInterrupt
+
+
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=METHODS, default="ours")
     parser.add_argument("--setting", choices=SETTINGS, default="main")
@@ -173,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
     log.info("%s/%s: %d trials, %d done, %d to run", args.method, args.setting, len(specs),
              len(done), len(todo))
     stack = None
+    # SIGTERM unwinds like Ctrl-C, so a launched stack is shut down with us, not orphaned.
+    signal.signal(signal.SIGTERM, _interrupt)
     if args.launch and todo:
         from aifnav.stack import METHODS as STACKS
         from aifnav.stack import Stack

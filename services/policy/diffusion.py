@@ -13,9 +13,11 @@ the first two steps of the generated sequence, conditioned on o_{t-1}, o_t only,
 all 66 steps; in the reply they are replaced by the executed ones, so every candidate starts from
 what the robot did. Option ``inpaint_past=True``: they are *inpainted* as known values (set clean in
 a_{t,k} in training, loss on the future only; reset before every reverse step, Diffuser-style).
-Measured on the simulated room at the cpu preset, the inpainted model's held-out loss was the same
-with shuffled images (0.0766 vs 0.0766): the past actions explain the near future so well that it
-ignored the camera, which is why the paper's form is the default.
+Measured on the simulated room at the cpu preset (~1,400 steps), the inpainted model's held-out
+loss was the same with shuffled images (0.0766 vs 0.0767) and its best-of-8 ADE to the operator's
+path barely moved with another frame's images (0.289 vs 0.292 m): the past actions explain the near
+future so well that it ignored the camera. The paper's form is the default; at the cpu budget it
+needs ``--init-encoder`` (see train.py) to pick up the camera within 20 minutes.
 
 Training: ε-prediction MSE (eq. loss_DP) with K = 100 DDPM steps on the squared-cosine schedule
 (Diffusion Policy's default; the paper does not name one). Inference: DDIM with K = 10, all

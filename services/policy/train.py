@@ -8,7 +8,15 @@ a_{t-1} took o_{t-1} to o_t). Before an episode's first frame the robot stood st
 there are zero and o_{t-1} repeats o_t. The last episode is held out for validation (and eval).
 
 Outputs in ``--out``: the checkpoint (see checkpoint.py), ``loss.csv`` (step, epoch, split, loss)
-and ``loss.png``. ``--resume`` continues from the checkpoint there with its optimizer and EMA.
+and ``loss.png``. ``--resume`` continues from the checkpoint there with its optimizer and EMA;
+``--state-dir`` keeps the resume state (raw weights, optimizer) out of a deployable ``--out``.
+
+``--init-encoder CKPT`` starts the observation encoder from another policy checkpoint (a trained
+GSP) and then trains everything end to end. A CPU-budget measure, not the paper's: the ε-prediction
+loss gives the encoder a weak signal (at high noise it hardly depends on the condition), and in
+~1,400 one-core steps from scratch the diffusion policy learned to ignore the camera (best-of-8 ADE
+0.354 m with the true images, 0.358 m with another frame's); from the GSP encoder, 2,300 steps
+gave 0.358 vs 0.412 m.
 """
 
 from __future__ import annotations

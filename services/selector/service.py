@@ -331,6 +331,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="plan the next sequence when this many plan steps remain")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--efe-timeout", type=float, default=60.0)
+    parser.add_argument("--propose-timeout", type=float, default=20.0,
+                        help="CEM proposes by querying the world model 10 times: give it minutes")
     transport.add_zenoh_args(parser, service_modes=efe.MODES, service_default="full",
                              service_dest="efe_mode")
 
@@ -339,7 +341,7 @@ def run(args: argparse.Namespace) -> int:
     m, n = SAMPLING[args.preset]
     cfg = SelectorConfig(robot=args.robot, mode=args.efe_mode, M=args.M or m, N=args.N or n,
                          num_candidates=args.candidates, overlap=args.overlap, seed=args.seed,
-                         efe_timeout=args.efe_timeout)
+                         efe_timeout=args.efe_timeout, propose_timeout=args.propose_timeout)
     stop = transport.StopFlag().install()
     with transport.open_session(transport.config_from_args(args)) as session:
         selector = Selector(session, cfg).start()

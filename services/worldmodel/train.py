@@ -9,9 +9,10 @@ which needs no saved RNG state. Writes ``loss.csv`` (one row per update, held-ou
 checkpoint) and ``loss.png`` beside the checkpoint.
 
 Measured cost (this machine, one thread; ``train_seconds`` in config.json): cpu preset ≈ 0.85 s
-an update (8 × 50 images), so 1,100 updates ≈ 16 min; the paper width ≈ 1.7 s an update at
-batch 8 here, and the ``paper`` preset (batch 16, 50,000 updates) is ≈ 47 h on this CPU — a GPU
-job.
+an update (8 × 50 images) with a core to itself, so 1,100 updates ≈ 16 min; the shipped models
+took 2.1 s an update (39 min) because four to five training jobs shared the two cores. The paper
+width ≈ 1.7 s an update at batch 8 here, and the ``paper`` preset (batch 16, 50,000 updates) is
+≈ 47 h on this CPU — a GPU job.
 """
 
 from __future__ import annotations
