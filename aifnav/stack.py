@@ -103,9 +103,20 @@ class Stack:
         log.info("started %s (pid %d): %s", name, proc.pid, " ".join(argv[3:]))
         return proc
 
+    def wait_router(self, timeout: float = 60.0) -> None:
+        """Block until the router accepts TCP connections (its process imports zenoh first)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.check()
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", self.port)) == 0:
+                    return
+            time.sleep(0.1)
+        raise TimeoutError(f"router on {self.endpoint} not listening after {timeout:.0f} s")
+
     def start(self) -> Stack:
         self.start_one("router")
-        time.sleep(1.0)
+        self.wait_router()
         for name in ("bridge", "worldmodel", "policy", "selector"):
             self.start_one(name)
         return self
