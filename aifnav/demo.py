@@ -59,10 +59,12 @@ def plot_values(reports: list[dict], out: Path) -> None:
     plt.close(fig)
 
 
-def write_gif(frames: list[np.ndarray], out: Path, every: int = 2) -> None:
+def write_gif(frames: list[np.ndarray], out: Path, every: int = 2,
+              size: tuple[int, int] = (160, 120)) -> None:
+    """Every ``every``-th camera frame at ``size`` (w, h): a 1000-step episode stays ~2 MB."""
     from PIL import Image
 
-    imgs = [Image.fromarray(f) for f in frames[::every]]
+    imgs = [Image.fromarray(f).resize(size) for f in frames[::every]]
     if imgs:
         imgs[0].save(out, save_all=True, append_images=imgs[1:], duration=int(200 * every),
                      loop=0)
