@@ -84,3 +84,17 @@ def check_past(past_actions, past_steps: int) -> np.ndarray:
     if past.shape != (past_steps, 2) or not np.isfinite(past).all():
         raise ValueError(f"past_actions must be finite ({past_steps}, 2), got {past.shape}")
     return past
+
+
+def propose_inputs(images, past_actions, num_candidates: int, hw: tuple[int, int],
+                   past_steps: int, normalizer: ActionNormalizer
+                   ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    """What every policy's ``propose`` checks and prepares: images (2, h, w, 3) uint8 and the
+    normalised past actions (past_steps, 2) on the normaliser's device, and the raw past actions
+    (past_steps, 2) that the reply repeats."""
+    if num_candidates < 1:
+        raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
+    past_np = check_past(past_actions, past_steps)
+    device = normalizer.a_min.device
+    imgs = torch.from_numpy(prepare_images(images, hw)).to(device)
+    return imgs, normalizer.normalize(torch.from_numpy(past_np).to(device)), past_np

@@ -18,35 +18,24 @@ from __future__ import annotations
 
 import copy
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from aifnav.atomic import write_atomic
 from services.policy.config import CONFIGS
 
 FORMAT = "aifnav-policy"
 VERSION = 1
 
 
-def _atomic(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; services may run as another user
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _save_tensors(path: Path, tensors: dict[str, torch.Tensor], step: int) -> None:
     flat = {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}
-    _atomic(path, lambda tmp: save_file(flat, tmp, metadata={"step": str(step)}))
+    write_atomic(path, lambda tmp: save_file(flat, tmp, metadata={"step": str(step)}))
 
 
 def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
@@ -112,7 +101,7 @@ def save(out: str | Path, model: nn.Module, train_cfg=None, ema: EMA | None = No
         _save_tensors(state / "optimizer.safetensors", tensors, step)
         meta["optimizer"] = opt_meta
     text = json.dumps(meta, indent=1)
-    _atomic(out / "config.json", lambda tmp: Path(tmp).write_text(text))
+    write_atomic(out / "config.json", lambda tmp: Path(tmp).write_text(text))
     return out
 
 

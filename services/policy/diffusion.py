@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.policy.actions import ActionNormalizer, check_past, clip_velocity, prepare_images
+from services.policy.actions import ActionNormalizer, clip_velocity, propose_inputs
 from services.policy.config import DiffusionConfig
 from services.policy.ddim import NoiseSchedule
 from services.policy.obs_encoder import ObsEncoder
@@ -108,13 +108,10 @@ class DiffusionPolicy(nn.Module):
     def propose(self, images, past_actions, num_candidates: int, seed: int | None = None,
                 n: int = 0) -> np.ndarray:
         """images (2, H, W, 3) uint8 [o_{t-1}, o_t], past (2, 2) → (num, 2 + T_F, 2) float32."""
-        if num_candidates < 1:
-            raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
-        past_np = check_past(past_actions, self.cfg.past_steps)
-        device = self.normalizer.a_min.device
-        imgs = torch.from_numpy(prepare_images(images, self.cfg.image_hw)).to(device)
+        c = self.cfg
+        imgs, past, past_np = propose_inputs(images, past_actions, num_candidates, c.image_hw,
+                                             c.past_steps, self.normalizer)
         cond = self.encoder(imgs[None]).expand(num_candidates, -1)  # encode once, (n, C)
-        past = self.normalizer.normalize(torch.from_numpy(past_np).to(device))
         x = self.sample(cond, past[None].expand(num_candidates, -1, -1), make_generator(seed))
         a = clip_velocity(self.normalizer.unnormalize(x[:, : self.cfg.seq_len]).cpu().numpy())
         if self.cfg.past_steps:

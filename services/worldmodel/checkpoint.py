@@ -14,26 +14,13 @@ interruption between files is detected instead of silently mixing two steps. Not
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 
+from aifnav.atomic import write_atomic
 from services.worldmodel.config import FeatureConfig, WorldModelConfig
-
-
-def _atomic(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; checkpoints are shared files
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], str]:
@@ -61,13 +48,13 @@ def save(out: str | Path, model: torch.nn.Module, info: dict, step: int,
     out.mkdir(parents=True, exist_ok=True)
     meta = {"step": str(step)}
     weights = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
-    _atomic(out / "model.safetensors", lambda p: save_file(weights, p, metadata=meta))
+    write_atomic(out / "model.safetensors", lambda p: save_file(weights, p, metadata=meta))
     if optimizer is not None:
         tensors, groups = _optimizer_tensors(optimizer)
-        _atomic(out / "train_state.safetensors",
+        write_atomic(out / "train_state.safetensors",
                 lambda p: save_file(tensors, p, metadata={**meta, "param_groups": groups}))
     text = json.dumps({**info, "step": step}, indent=1)
-    _atomic(out / "config.json", lambda p: Path(p).write_text(text))
+    write_atomic(out / "config.json", lambda p: Path(p).write_text(text))
     return out
 
 
