@@ -30,6 +30,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("train", "feature"): ("services.worldmodel.train_feature", "train the feature encoder f"),
     ("train", "policy"): ("services.policy.train", "train the diffusion policy or GSP"),
     ("eval", "imagine"): ("aifnav.eval.imagine", "Table I: imagination SSIM/PSNR per model"),
+    ("eval", "rank"): ("aifnav.eval.rank", "does imagination tell where candidates lead (sim)"),
     ("eval", "policy"): ("aifnav.eval.policy", "Fig. 6: candidate trajectories and diversity"),
     ("eval", "nav"): ("aifnav.eval.nav", "navigation trials over Zenoh, paper tables"),
     ("goal", "set"): ("services.client.goal", "set the goal image"),

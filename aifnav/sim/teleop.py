@@ -22,7 +22,6 @@ commands and odometry go into the dataset the models train on.
 
 from __future__ import annotations
 
-import heapq
 import math
 from dataclasses import dataclass
 
@@ -30,6 +29,7 @@ import numpy as np
 
 from aifnav.presets import DT, MAX_ANGULAR, MAX_LINEAR, MIN_LINEAR
 from aifnav.sim.coverage import Coverage
+from aifnav.sim.geodesic import distance_field
 from aifnav.sim.robot import Pose, unicycle_substeps, wrap
 from aifnav.sim.room import Room
 
@@ -197,7 +197,7 @@ class RoamingTeleop:
         n = int(np.argmin(d2))
         self.target_xy = ((fi[n] + 0.5) * res, (fj[n] + 0.5) * res)
         self.target_steps = 0
-        self.dist_field = _distance_field(self.nav_free, (int(fj[n]), int(fi[n])), res)
+        self.dist_field = distance_field(self.nav_free, (int(fj[n]), int(fi[n])), res)
 
     def _dist(self, pose: Pose) -> float:
         res, (ny, nx) = self.cfg.nav_res, self.nav_free.shape
@@ -209,27 +209,3 @@ class RoamingTeleop:
 def _ahead(pose: Pose, dist: float, angle: float) -> Pose:
     a = pose[2] + angle
     return (pose[0] + dist * math.cos(a), pose[1] + dist * math.sin(a), wrap(a))
-
-
-def _distance_field(free: np.ndarray, goal: tuple[int, int], res: float,
-                    blocked_cost: float = 20.0) -> np.ndarray:
-    """Shortest-path length (m) from every grid cell to ``goal`` (8-connected Dijkstra). Blocked
-    cells are allowed at ``blocked_cost`` times the price so the field is finite everywhere
-    (the robot can stand in a cell the clearance-inflated grid calls blocked)."""
-    ny, nx = free.shape
-    dist = np.full((ny, nx), np.inf)
-    dist[goal] = 0.0
-    heap = [(0.0, goal)]
-    steps = [(dj, di, math.hypot(dj, di)) for dj in (-1, 0, 1) for di in (-1, 0, 1) if dj or di]
-    while heap:
-        d, (j, i) = heapq.heappop(heap)
-        if d > dist[j, i]:
-            continue
-        for dj, di, length in steps:
-            jj, ii = j + dj, i + di
-            if 0 <= jj < ny and 0 <= ii < nx:
-                nd = d + length * res * (1.0 if free[jj, ii] else blocked_cost)
-                if nd < dist[jj, ii]:
-                    dist[jj, ii] = nd
-                    heapq.heappush(heap, (nd, (jj, ii)))
-    return dist

@@ -82,6 +82,14 @@ class WorldModelConfig(_Strict):
     free_nats: float = Field(default=1.0, ge=0.0)
     unimix: float = Field(default=0.01, ge=0.0, lt=1.0)
     dl_pred_weight: float = Field(default=1.0, ge=0.0)
+    # options beyond the paper (off here; see action_input.py and overshoot.py)
+    action_norm: bool = False  # (v, w) → [−1, 1] at the transition's input
+    overshoot: int = Field(default=0, ge=0)  # open-loop depth K of latent overshooting
+    overshoot_weight: float = Field(default=1.0, ge=0.0)
+    overshoot_recon: float = Field(default=0.0, ge=0.0)  # image term on open-loop states
+    feature_head: int = Field(default=0, ge=0)  # out dim of a head predicting f(o_t); 0 = none
+    feature_weight: float = Field(default=1.0, ge=0.0)
+    extrinsic_source: Literal["decoded", "head"] = "decoded"  # f(decoder(z)) or head(z)
 
     @model_validator(mode="after")
     def _check(self):
@@ -92,6 +100,9 @@ class WorldModelConfig(_Strict):
         if h % 20 or w % 20:
             raise ValueError(f"image_hw must be multiples of 20 (two ×2 pixel shuffles after a "
                              f"stride-5 stem), got {self.image_hw}")
+        if self.extrinsic_source == "head" and not self.feature_head:
+            raise ValueError(f"extrinsic_source 'head' needs feature_head > 0, "
+                             f"got {self.feature_head}")
         if self.kind != "mtrssm" and self.rssm_layers is None:
             self.rssm_layers = RSSM_LAYERS[self.kind]
         return self
@@ -145,6 +156,10 @@ class WorldModelTrainConfig(_Strict):
     held_out: int = Field(default=1, ge=0)  # last episodes kept for evaluation
     ckpt_every: int = Field(default=200, ge=1)  # updates, rounded up to a whole sub-window
     seed: int = 0
+    # options beyond the paper: the transition's input is the command (paper) or the motion
+    # achieved by odometry (aifnav/data/motion.py); f checkpoint whose f(o_t) the feature head fits
+    action_source: Literal["command", "odometry"] = "command"
+    feature_checkpoint: str | None = None
 
     @model_validator(mode="after")
     def _check(self):

@@ -22,7 +22,10 @@ sampling noise, so differences in G come from the actions, not from luck (two eq
 equal EFE). Sampling is by inverse CDF from these uniforms (``belief.sample_st``), which is what
 lets a per-candidate, per-sample loop reproduce the batch exactly (tests/test_imagine.py).
 
-For a one-level RSSM, steps (1)–(2) do not exist; the higher noise is zero-width and ignored.
+With ``extrinsic_source = "head"`` (an option, ``overshoot.py``) the extrinsic term reads the
+feature head of the imagined state, MSE(head(z_τ), f(o_g)), instead of f(ô_τ); the epistemic term
+is unchanged. For a one-level RSSM, steps (1)–(2) do not exist; the higher noise is zero-width
+and ignored.
 The imagined image is clamped to [0, 1] before it is re-encoded and fed to f, as a real camera
 image would be.
 """
@@ -101,6 +104,7 @@ def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
     b = belief.repeat(batch)
     acts = candidates.to(device, dtype).repeat_interleave(M * N, dim=0)  # (B, T, 2), (i, m, j)
     goal = goal_feature.to(device, dtype).view(1, -1)
+    from_head = model.cfg.extrinsic_source == "head"
     epistemic = torch.empty(n, steps, dtype=dtype, device=device)
     extrinsic = torch.empty(n, steps, dtype=dtype, device=device)
     for t in range(steps):
@@ -109,9 +113,11 @@ def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
         u_post = noise.post[t].view(1, M, N, gl).expand(n, M, N, gl).reshape(batch, gl)
         pred, prior_l, _ = model.predict(b, acts[:, t], noise_h=u_h)             # (1)–(4)
         s_hat = sample_st(prior_l, u_prior)
-        o_hat = model.decode(pred._replace(s_l=s_hat)).clamp(0.0, 1.0)           # (5)
+        imagined = pred._replace(s_l=s_hat)
+        o_hat = model.decode(imagined).clamp(0.0, 1.0)                           # (5)
         post_l = model.posterior(pred, model.encode(o_hat))                      # (6)
         epistemic[:, t] = kl_categorical(post_l, prior_l).view(n, M * N).mean(1)
-        extrinsic[:, t] = feature_mse(feature(o_hat), goal).view(n, M * N).mean(1)
+        f_hat = model.feature_head(imagined.features()) if from_head else feature(o_hat)
+        extrinsic[:, t] = feature_mse(f_hat, goal).view(n, M * N).mean(1)
         b = pred._replace(s_l=sample_st(post_l, u_post))
     return epistemic, extrinsic

@@ -39,6 +39,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from services.worldmodel.action_input import action_input
 from services.worldmodel.belief import (
     Belief,
     imagine_step,
@@ -53,6 +54,7 @@ from services.worldmodel.belief import (
 from services.worldmodel.config import WorldModelConfig
 from services.worldmodel.decoder import Decoder
 from services.worldmodel.encoder import Encoder
+from services.worldmodel.overshoot import extra_terms
 
 
 def mlp(i: int, h: int, o: int) -> nn.Sequential:
@@ -88,7 +90,10 @@ class MTRSSM(nn.Module):
         self.prior_l = mlp(cfg.d_l, cfg.hidden, self.sl_dim)
         self.post_l = mlp(cfg.d_l + cfg.embed_dim, cfg.hidden, self.sl_dim)
         self.dl_head = mlp(cfg.d_h + self.sh_dim, cfg.hidden, cfg.d_l)  # μ^h(z^h_{t-1})
-        self.decoder = Decoder(cfg, cfg.d_h + self.sh_dim + cfg.d_l + self.sl_dim)
+        feat = cfg.d_h + self.sh_dim + cfg.d_l + self.sl_dim
+        self.decoder = Decoder(cfg, feat)
+        # option (overshoot.py): f(o_t) read from the state; None in the paper's model
+        self.feature_head = mlp(feat, cfg.hidden, cfg.feature_head) if cfg.feature_head else None
 
     # ------------------------------------------------------------------ state
     def initial(self, batch: int) -> Belief:
@@ -120,7 +125,8 @@ class MTRSSM(nn.Module):
         post_h = probs_from_logits(
             self.post_h(torch.cat([d_h, belief.d_l, belief.s_l], -1)), c.s_h[1], c.unimix)
         s_h = sample_st(post_h, noise_h, generator)                                       # (2)
-        u_l, d_l = self.f_l(torch.cat([belief.d_l, belief.s_l, s_h, action_prev], -1),
+        a = action_input(action_prev, c.action_norm)
+        u_l, d_l = self.f_l(torch.cat([belief.d_l, belief.s_l, s_h, a], -1),
                             belief.u_l)                                                   # (3)
         prior_l = probs_from_logits(self.prior_l(d_l), c.s_l[1], c.unimix)                # (4)
         pred = Belief(d_h, s_h, d_l, belief.s_l, u_h, u_l)
@@ -143,9 +149,12 @@ class MTRSSM(nn.Module):
 
     # ------------------------------------------------------------------ L_WM
     def loss(self, images: torch.Tensor, actions_prev: torch.Tensor, belief: Belief,
-             generator: torch.Generator | None = None
+             generator: torch.Generator | None = None, features: torch.Tensor | None = None
              ) -> tuple[torch.Tensor, dict[str, float], Belief]:
         """L_WM over a (B, T, 3, H, W) chunk with actions a_{t-1} (B, T, 2), from ``belief``.
+
+        ``features`` (B, T, D) = f(o_t) feed the feature head when the model has one; the
+        options of ``overshoot.py`` add their terms (nothing when off).
 
         Returns the scalar loss (mean over B of the sum over T, divided by T so the scale does
         not depend on the chunk length), float metrics, and the final belief (not detached).
@@ -153,10 +162,11 @@ class MTRSSM(nn.Module):
         c = self.cfg
         b, t = images.shape[:2]
         embeds = self.encoder(images.flatten(0, 1)).view(b, t, -1)
-        beliefs, kls_l, kls_h, kl_raw_l, kl_raw_h, dl_err = [], [], [], [], [], []
+        beliefs, posts, kls_l, kls_h, kl_raw_l, kl_raw_h, dl_err = [], [], [], [], [], [], []
         for k in range(t):
             belief, st = self.observe(belief, actions_prev[:, k], embeds[:, k], generator)
             beliefs.append(belief)
+            posts.append(st["post_l"])
             kls_l.append(kl_loss(st["post_l"], st["prior_l"], c.kl_balance, c.free_nats))
             kls_h.append(kl_loss(st["post_h"], st["prior_h"], c.kl_balance, c.free_nats))
             kl_raw_l.append(st["kl_l"].detach())
@@ -166,11 +176,14 @@ class MTRSSM(nn.Module):
         rec = recon_loss(self, seq, images)                                   # (B, T)
         kl_l, kl_h, dl = torch.stack(kls_l, 1), torch.stack(kls_h, 1), torch.stack(dl_err, 1)
         total = rec + c.beta * (kl_l + kl_h) + c.dl_pred_weight * dl
-        loss = total.mean()
+        extra, extra_metrics = extra_terms(self, seq, torch.stack(posts, 1), actions_prev, images,
+                                           features, generator)
+        loss = total.mean() + extra
         metrics = {
             "loss": float(loss.detach()),
             "recon_mse": float(rec.detach().mean()) / images[0, 0].numel(),
             "kl_l": float(torch.stack(kl_raw_l).mean()),
             "kl_h": float(torch.stack(kl_raw_h).mean()), "dl_pred": float(dl.detach().mean()),
+            **extra_metrics,
         }
         return loss, metrics, belief

@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from services.worldmodel.action_input import action_input
 from services.worldmodel.belief import (
     Belief,
     imagine_step,
@@ -30,6 +31,7 @@ from services.worldmodel.config import WorldModelConfig
 from services.worldmodel.decoder import Decoder
 from services.worldmodel.encoder import Encoder
 from services.worldmodel.mtrssm import mlp
+from services.worldmodel.overshoot import extra_terms
 
 
 class RSSM(nn.Module):
@@ -51,6 +53,8 @@ class RSSM(nn.Module):
         self.prior_net = mlp(self.d_dim, cfg.hidden, self.s_dim)
         self.post_net = mlp(self.d_dim + cfg.embed_dim, cfg.hidden, self.s_dim)
         self.decoder = Decoder(cfg, self.d_dim + self.s_dim)
+        self.feature_head = (mlp(self.d_dim + self.s_dim, cfg.hidden, cfg.feature_head)
+                             if cfg.feature_head else None)
 
     def initial(self, batch: int) -> Belief:
         p = next(self.parameters())
@@ -72,7 +76,7 @@ class RSSM(nn.Module):
 
         ``noise_h`` is accepted and unused (one level: there is no higher sample to draw).
         """
-        x = self.inp(torch.cat([belief.s_l, action_prev], -1))
+        x = self.inp(torch.cat([belief.s_l, action_input(action_prev, self.cfg.action_norm)], -1))
         hs = torch.split(belief.d_l, self.widths, dim=-1)
         new = []
         for cell, h in zip(self.cells, hs, strict=True):
@@ -96,21 +100,26 @@ class RSSM(nn.Module):
         return imagine_step(self, belief, action_prev, generator)
 
     def loss(self, images: torch.Tensor, actions_prev: torch.Tensor, belief: Belief,
-             generator: torch.Generator | None = None
+             generator: torch.Generator | None = None, features: torch.Tensor | None = None
              ) -> tuple[torch.Tensor, dict[str, float], Belief]:
         """β KL + image term over a (B, T, 3, H, W) chunk; same conventions as MTRSSM.loss."""
         c = self.cfg
         b, t = images.shape[:2]
         embeds = self.encoder(images.flatten(0, 1)).view(b, t, -1)
-        beliefs, kls, raw = [], [], []
+        beliefs, posts, kls, raw = [], [], [], []
         for k in range(t):
             belief, st = self.observe(belief, actions_prev[:, k], embeds[:, k], generator)
             beliefs.append(belief)
+            posts.append(st["post_l"])
             kls.append(kl_loss(st["post_l"], st["prior_l"], c.kl_balance, c.free_nats))
             raw.append(st["kl_l"].detach())
-        rec = recon_loss(self, stack_beliefs(beliefs), images)
-        loss = (rec + c.beta * torch.stack(kls, 1)).mean()
+        seq = stack_beliefs(beliefs)
+        rec = recon_loss(self, seq, images)
+        extra, extra_metrics = extra_terms(self, seq, torch.stack(posts, 1), actions_prev, images,
+                                           features, generator)
+        loss = (rec + c.beta * torch.stack(kls, 1)).mean() + extra
         metrics = {"loss": float(loss.detach()),
                    "recon_mse": float(rec.detach().mean()) / images[0, 0].numel(),
-                   "kl_l": float(torch.stack(raw).mean()), "kl_h": 0.0, "dl_pred": 0.0}
+                   "kl_l": float(torch.stack(raw).mean()), "kl_h": 0.0, "dl_pred": 0.0,
+                   **extra_metrics}
         return loss, metrics, belief

@@ -25,7 +25,8 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-CSV_FIELDS = ["step", "loss", "recon_mse", "kl_l", "kl_h", "dl_pred", "val_loss", "seconds"]
+CSV_FIELDS = ["step", "loss", "recon_mse", "kl_l", "kl_h", "dl_pred", "feat", "os_kl", "os_mse",
+              "os_feat", "val_loss", "seconds"]
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -38,6 +39,32 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--updates", type=int, default=None, help="override the preset")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 per model)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a model or trainer config field (JSON value), e.g. "
+                             "--set action_norm=true --set overshoot=16; repeatable")
+
+
+def parse_overrides(items: list[str], model_fields, train_fields) -> tuple[dict, dict]:
+    """``["a=1", "b=true"]`` → (model overrides, trainer overrides); values are JSON (or text)."""
+    import json
+
+    model, train = {}, {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set must be FIELD=VALUE, got {item!r}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        if key in model_fields:
+            model[key] = value
+        elif key in train_fields:
+            train[key] = value
+        else:
+            raise ValueError(f"--set field must be a world-model or trainer config field, "
+                             f"got {key!r}")
+    return model, train
 
 
 # ------------------------------------------------------------------ shared with train_feature
@@ -107,6 +134,43 @@ def load_batch(frames, actions, spans: list[tuple[int, int]]):
     return images, torch.from_numpy(acts)
 
 
+def training_actions(ds, source: str):
+    """The (N, 2) actions the transition is trained on: commands, or odometry's achieved motion."""
+    from aifnav.data.motion import achieved_actions
+
+    if source == "command":
+        return ds.actions
+    return achieved_actions(ds.odom, ds.episodes, ds.actions, ds.meta.get("dt", 0.2))
+
+
+def frame_features(feature_ckpt, frames, batch: int = 512):
+    """f(o) of every frame (N, D) float32, for the feature head's targets; None without f."""
+    import numpy as np
+    import torch
+
+    from services.worldmodel import checkpoint
+
+    if not feature_ckpt:
+        return None
+    f = checkpoint.load_feature(feature_ckpt)
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(frames), batch):
+            x = torch.from_numpy(np.array(frames[i:i + batch])).permute(0, 3, 1, 2)
+            out.append(f(x.float().div_(255.0)).numpy())
+    return np.concatenate(out).astype(np.float32)
+
+
+def feature_batch(features, spans):
+    """(B, T, D) f(o_t) of the spans, or None."""
+    import numpy as np
+    import torch
+
+    if features is None:
+        return None
+    return torch.from_numpy(np.stack([features[s:e] for s, e in spans]))
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
@@ -137,9 +201,19 @@ def run(args: argparse.Namespace) -> int:
                                     args.preset)
     if args.updates is not None:
         tcfg = tcfg.model_copy(update={"updates": args.updates})
+    model_set, train_set = parse_overrides(args.set, WorldModelConfig.model_fields,
+                                           WorldModelTrainConfig.model_fields)
+    if model_set:
+        cfg = WorldModelConfig.model_validate({**cfg.model_dump(), **model_set})
+    if train_set:
+        tcfg = WorldModelTrainConfig.model_validate({**tcfg.model_dump(), **train_set})
+    if cfg.feature_head and not tcfg.feature_checkpoint:
+        raise ValueError(f"feature_head={cfg.feature_head} needs a feature_checkpoint "
+                         f"(--set feature_checkpoint=models/feature), got None")
 
     ds = Dataset.open(args.data)
-    frames, actions = ds.frames(cfg.image_hw), ds.actions
+    frames, actions = ds.frames(cfg.image_hw), training_actions(ds, tcfg.action_source)
+    features = frame_features(tcfg.feature_checkpoint, frames) if cfg.feature_head else None
     train_eps, val_eps = split_episodes(ds, tcfg.held_out)
     windows = WindowView(ds, windowing_for(tcfg.seq_len), train_eps)
     if len(windows) == 0:
@@ -170,7 +244,9 @@ def run(args: argparse.Namespace) -> int:
         checkpoint.save(out, model, {**meta, "train_seconds": seconds, "val_loss": val}, step,
                         opt)
         write_csv(out / "loss.csv", rows, CSV_FIELDS)
-        plot_curves(out / "loss.png", rows, ["loss", "recon_mse", "kl_l", "kl_h", "val_loss"],
+        keys = ["loss", "recon_mse", "kl_l", "kl_h", "val_loss"]
+        keys += [k for k in ("feat", "os_kl", "os_mse") if k in rows[-1]]
+        plot_curves(out / "loss.png", rows, keys,
                     f"{cfg.kind} ({meta['preset']})")
 
     bar = tqdm(total=tcfg.updates, initial=step, desc=f"train {cfg.kind}", unit="upd")
@@ -180,8 +256,11 @@ def run(args: argparse.Namespace) -> int:
         iteration = step // chunks
         rng = np.random.default_rng([tcfg.seed, iteration])
         idx = rng.choice(len(windows), tcfg.batch_size, replace=len(windows) < tcfg.batch_size)
-        images, acts = load_batch(frames, actions, [windows.sample(int(i), rng) for i in idx])
+        spans = [windows.sample(int(i), rng) for i in idx]
+        images, acts = load_batch(frames, actions, spans)
         images, acts = images.to(args.device), acts.to(args.device)
+        feats = feature_batch(features, spans)
+        feats = feats.to(args.device) if feats is not None else None
         belief = model.initial(tcfg.batch_size)
         # latent sampling noise seeded per sub-window too, so a resumed run is the same run
         gen = torch.Generator(device=args.device).manual_seed(tcfg.seed * 1_000_003 + iteration)
@@ -190,7 +269,8 @@ def run(args: argparse.Namespace) -> int:
                 break
             t0 = time.perf_counter()
             sl = slice(c * tcfg.tbptt, (c + 1) * tcfg.tbptt)
-            loss, metrics, belief = model.loss(images[:, sl], acts[:, sl], belief, gen)
+            loss, metrics, belief = model.loss(images[:, sl], acts[:, sl], belief, gen,
+                                               feats[:, sl] if feats is not None else None)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
@@ -204,7 +284,7 @@ def run(args: argparse.Namespace) -> int:
             bar.set_postfix(loss=f"{metrics['loss']:.1f}", mse=f"{metrics['recon_mse']:.4f}",
                             kl=f"{metrics['kl_l']:.2f}/{metrics['kl_h']:.2f}")
         if step - last_ckpt >= tcfg.ckpt_every or step >= tcfg.updates:
-            save(_val_loss(model, frames, actions, val_span, tcfg, args.device))
+            save(_val_loss(model, frames, actions, val_span, tcfg, args.device, features))
             last_ckpt = step
     bar.close()
     log.info("done: %d updates, %.0f s of training", step, seconds)
@@ -219,19 +299,21 @@ def _val_spans(ds, episode: int, tcfg) -> list[tuple[int, int]]:
     return [(a, a + length) for a in starts if a + length <= e]
 
 
-def _val_loss(model, frames, actions, spans, tcfg, device) -> float:
+def _val_loss(model, frames, actions, spans, tcfg, device, features=None) -> float:
     import torch
 
     model.eval()
     images, acts = load_batch(frames, actions, spans)
+    feats = feature_batch(features, spans)
     total, n = 0.0, 0
     gen = torch.Generator(device=device).manual_seed(tcfg.seed)
     with torch.no_grad():
         belief = model.initial(len(spans))
         for c in range(0, images.shape[1], tcfg.tbptt):
             sl = slice(c, c + tcfg.tbptt)
+            f = feats[:, sl].to(device) if feats is not None else None
             loss, _, belief = model.loss(images[:, sl].to(device), acts[:, sl].to(device), belief,
-                                         gen)
+                                         gen, f)
             total, n = total + float(loss), n + 1
     model.train()
     return total / max(n, 1)

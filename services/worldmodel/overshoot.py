@@ -1,0 +1,100 @@
+"""Open-loop (overshooting) terms of the world-model loss, and the feature head (options).
+
+L_WM trains every prior one step ahead of a posterior that has just seen the frame, so the
+transition may ignore the action: the next observation corrects it. A decision imagines 64 steps
+without observations, and what it needs is that those open-loop states know where the robot will
+be. Both options below are beyond the paper and off in its preset (DESIGN §7):
+
+- *latent overshooting* (Hafner et al., PlaNet, 2019, eq. 7): from every filtered state z_t of a
+  chunk, roll the prior open-loop with the recorded actions for k = 1…K steps and pull the k-step
+  prior of s^l towards the (stop-gradient) posterior that saw o_{t+k}:
+  ``KL[sg(q(s^l_{t+k} | o_≤t+k)) ‖ p(s^l_{t+k} | z_t, a_{t:t+k})]`` (free bits as the one-step
+  KL), averaged over depths; optionally the decoder's image term on a random subset of the
+  open-loop states (``overshoot_recon``), so imagined frames, not only latents, move;
+- a *feature head*: an MLP from the state [d^h, s^h, d^l, s^l] to f(o_t), the feature encoder's
+  output for the real frame, trained on filtered and open-loop states alike. The extrinsic term
+  can then read MSE(head(z), f(o_g)) from the imagined state (``extrinsic_source = "head"``)
+  instead of f(decoder(z)), which passes through blurred 64-step pixels.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from services.worldmodel.belief import Belief, kl_categorical, sample_st
+
+
+def flat(b: Belief) -> Belief:
+    """(B, T, ·) → (B·T, ·)."""
+    return Belief(*(x.flatten(0, 1) for x in b))
+
+
+def feature_error(model, b: Belief, target: torch.Tensor) -> torch.Tensor:
+    """Summed squared error of the feature head, (…, ·) states vs (…, D) targets → (…,)."""
+    return (model.feature_head(b.features()) - target).pow(2).sum(-1)
+
+
+def overshoot_terms(model, seq: Belief, posts_l: torch.Tensor, actions_prev: torch.Tensor,
+                    images: torch.Tensor, features: torch.Tensor | None,
+                    generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+    """Open-loop terms over a chunk, a scalar to add to the batch-mean loss, and metrics.
+
+    seq: filtered beliefs (B, T, ·); posts_l: their lower posteriors (B, T, Gl, Kl);
+    actions_prev (B, T, 2) with actions_prev[:, t] = a_{t-1}; images (B, T, 3, H, W);
+    features (B, T, D) = f(o_t) or None.
+    """
+    c = model.cfg
+    b, t = actions_prev.shape[:2]
+    depth = min(c.overshoot, t - 1)
+    total = images.new_zeros(())
+    kls, recs, feats = [], [], []
+    cur = seq
+    for k in range(1, depth + 1):
+        # states at depth k-1 whose targets k-1 … T-2 advance to k … T-1
+        start = Belief(*(x[:, :-1] for x in cur))
+        n = t - k
+        pred, prior_l, _ = model.predict(flat(start), actions_prev[:, k:].flatten(0, 1),
+                                         generator=generator)
+        state = pred._replace(s_l=sample_st(prior_l, generator=generator))
+        target = posts_l[:, k:].flatten(0, 1).detach()
+        kl = kl_categorical(target, prior_l).clamp_min(c.free_nats).mean()
+        total = total + c.overshoot_weight * kl / depth
+        kls.append(float(kl.detach()))
+        if c.overshoot_recon > 0:
+            # a random 1/depth of the open-loop states: the decoder's cost stays ≈ one chunk's
+            m = max(1, (b * n) // depth)
+            idx = torch.randperm(b * n, generator=generator, device=images.device)[:m]
+            real = images[:, k:].flatten(0, 1)[idx]
+            rec = (model.decode(state.index(idx)) - real).pow(2).sum((1, 2, 3)).mean()
+            total = total + c.overshoot_recon * rec / depth
+            recs.append(float(rec.detach()) / real[0].numel())
+        if features is not None and model.feature_head is not None:
+            fe = feature_error(model, state, features[:, k:].flatten(0, 1)).mean()
+            total = total + c.feature_weight * fe / depth
+            feats.append(float(fe.detach()))
+        cur = Belief(*(x.view(b, n, *x.shape[1:]) for x in state))
+    metrics = {"os_kl": sum(kls) / max(len(kls), 1)}
+    if recs:
+        metrics["os_mse"] = sum(recs) / len(recs)
+    if feats:
+        metrics["os_feat"] = sum(feats) / len(feats)
+    return total, metrics
+
+
+def extra_terms(model, seq: Belief, posts_l: torch.Tensor, actions_prev: torch.Tensor,
+                images: torch.Tensor, features: torch.Tensor | None,
+                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+    """The options' terms of one chunk (zero when all are off): the feature head on the
+    filtered states, then the overshooting terms. Shapes as :func:`overshoot_terms`."""
+    c = model.cfg
+    total, metrics = images.new_zeros(()), {}
+    if features is not None and model.feature_head is not None:
+        fe = feature_error(model, flat(seq), features.flatten(0, 1)).mean()
+        total = total + c.feature_weight * fe
+        metrics["feat"] = float(fe.detach())
+    if c.overshoot > 0:
+        os_total, os_metrics = overshoot_terms(model, seq, posts_l, actions_prev, images,
+                                               features, generator)
+        total = total + os_total
+        metrics.update(os_metrics)
+    return total, metrics
