@@ -1,0 +1,77 @@
+"""``aifnav eval rank`` on random tiny models in the real sim room: the sim side tells the truth
+(rendered frames along each candidate, progress), the model side reacts to what the model does."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pytest
+import torch
+
+from aifnav.eval import rank
+from aifnav.presets import apply_preset
+from services.policy.config import model_config
+from services.policy.registry import POLICIES
+from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
+from services.worldmodel.feature import FeatureEncoder
+from services.worldmodel.registry import build_world_model
+
+
+def args(**kw) -> argparse.Namespace:
+    base = dict(seed=5, states=2, warmup=3, candidates=3, horizon=8, M=1, N=2, n=10,
+                variant="main", threads=1)
+    return argparse.Namespace(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def states():
+    torch.manual_seed(0)
+    policy = POLICIES["diffusion"](model_config("diffusion", "tiny")).eval()
+    return rank.sample_states(policy, args())
+
+
+def test_sim_truth_of_each_state(states):
+    assert len(states) == 2
+    for st in states:
+        assert st.candidates.shape == (3, 8, 2)
+        assert st.cand_frames.shape == (3, 8, 60, 80, 3) and st.cand_frames.dtype == np.uint8
+        assert st.cmd_frames.shape == (len(rank.COMMANDS), 8, 60, 80, 3)
+        assert st.warm_frames.shape == (4, 60, 80, 3) and st.warm_actions.shape == (3, 2)
+        stop = list(rank.COMMANDS).index("stop")
+        # standing still, the camera keeps seeing the decision frame
+        np.testing.assert_array_equal(st.cmd_frames[stop, -1], st.warm_frames[-1])
+        forward = list(rank.COMMANDS).index("forward")
+        assert np.abs(st.cmd_frames[forward, -1].astype(int) - st.warm_frames[-1]).mean() > 1
+        assert np.isfinite(st.cand_progress).all()
+
+
+def tiny_models(zero_actions: bool):
+    torch.manual_seed(1)
+    model = build_world_model(world_model_config("mtrssm", "tiny")).eval()
+    if zero_actions:  # a transition that cannot see the command
+        with torch.no_grad():
+            model.f_l.lin.weight[:, -2:] = 0.0
+    feature = FeatureEncoder(apply_preset(FeatureConfig(), FEATURE_PRESETS, "tiny")).eval()
+    return model, feature
+
+
+def test_a_model_blind_to_actions_has_zero_sensitivity(states):
+    model, feature = tiny_models(zero_actions=True)
+    entry, strips = rank.evaluate_model(model, feature, states, args())
+    assert entry["action_sensitivity"] == {"8": 0.0}
+    assert len(strips) == 2
+
+
+def test_entry_keys_and_bounds(states, tmp_path):
+    model, feature = tiny_models(zero_actions=False)
+    entry, strips = rank.evaluate_model(model, feature, states, args())
+    assert entry["action_sensitivity"]["8"] > 0
+    assert set(entry["rank_fidelity"]) == {"extrinsic", "epistemic", "G_progress",
+                                           "extrinsic_progress", "rendered_extrinsic_progress"}
+    p = entry["progress_m"]
+    assert p["oracle"] >= p["efe"] - 1e-9 and p["oracle"] >= p["random"] - 1e-9
+    rank.save_strip(tmp_path / "strip.png", strips, "tiny")
+    assert (tmp_path / "strip.png").stat().st_size > 1000
+    text = rank.table({"tiny": entry}, args())
+    assert "| tiny |" in text and "8 steps" in text
