@@ -8,8 +8,7 @@ be. Both options below are beyond the paper and off in its preset (DESIGN §7):
 - *latent overshooting* (Hafner et al., PlaNet, 2019, eq. 7): from every filtered state z_t of a
   chunk, roll the prior open-loop with the recorded actions for k = 1…K steps and pull the k-step
   prior of s^l towards the (stop-gradient) posterior that saw o_{t+k}:
-  ``KL[sg(q(s^l_{t+k} | o_≤t+k)) ‖ p(s^l_{t+k} | z_t, a_{t:t+k})]`` (free bits as the one-step
-  KL), averaged over depths; optionally the decoder's image term on a random subset of the
+  ``KL[sg(q(s^l_{t+k} | o_≤t+k)) ‖ p(s^l_{t+k} | z_t, a_{t:t+k})]``, averaged over depths; optionally the decoder's image term on a random subset of the
   open-loop states (``overshoot_recon``), so imagined frames, not only latents, move;
 - a *feature head*: an MLP from the state [d^h, s^h, d^l, s^l] to f(o_t), the feature encoder's
   output for the real frame, trained on filtered and open-loop states alike. The extrinsic term
@@ -57,12 +56,16 @@ def overshoot_terms(model, seq: Belief, posts_l: torch.Tensor, actions_prev: tor
                                          generator=generator)
         state = pred._replace(s_l=sample_st(prior_l, generator=generator))
         target = posts_l[:, k:].flatten(0, 1).detach()
-        kl = kl_categorical(target, prior_l).clamp_min(c.free_nats).mean()
+        # no free bits: the posterior is a fixed target here, so nothing can collapse, and a
+        # k-step prior within 1 nat of it should still be pulled closer
+        kl = kl_categorical(target, prior_l).mean()
         total = total + c.overshoot_weight * kl / depth
         kls.append(float(kl.detach()))
         if c.overshoot_recon > 0:
-            # a random 1/depth of the open-loop states: the decoder's cost stays ≈ one chunk's
-            m = max(1, (b * n) // depth)
+            # a random 1/(4 depth) of the open-loop states: over all depths the decoder's extra
+            # cost is a quarter of a chunk's (measured: the full chunk's worth made an update
+            # 1.4× slower)
+            m = max(1, (b * n) // (4 * depth))
             idx = torch.randperm(b * n, generator=generator, device=images.device)[:m]
             real = images[:, k:].flatten(0, 1)[idx]
             rec = (model.decode(state.index(idx)) - real).pow(2).sum((1, 2, 3)).mean()
