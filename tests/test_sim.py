@@ -275,3 +275,32 @@ def test_render_pattern_and_draw_room(room):
     draw_room(ax, room=room)
     assert len(ax.patches) > 100  # furniture footprints + pattern arrows + goal areas
     plt.close(fig)
+
+
+def test_create3_contact_keeps_turning_while_the_push_is_blocked(room):
+    room.reset((1.6, 0.8, -math.pi / 2))  # facing the entrance wall (y = 0)
+    for _ in range(20):
+        room.step(MAX_LINEAR, 0.0)
+    pressed = room.pose
+    odom_before = room.odom
+    room.step(MAX_LINEAR, 0.8)  # pushing on while steering: the push stops, the turn does not
+    assert room.pose[2] == pytest.approx(wrap(pressed[2] + 0.8 * DT), abs=0.03)
+    assert room.pose[1] - ROBOT_RADIUS >= -1e-6
+    assert room.last_blocked
+    assert abs(room.odom[2] - odom_before[2]) > 0.1  # the wheels turned, odometry says so
+    assert room.collisions == 1
+
+
+def test_freeze_contact_drops_the_whole_step(room):
+    from aifnav.sim.room import Room
+
+    with Room(contact="freeze") as frozen:
+        frozen.reset((1.6, 0.8, -math.pi / 2))
+        for _ in range(20):
+            frozen.step(MAX_LINEAR, 0.0)
+        pressed = frozen.pose
+        frozen.step(MAX_LINEAR, 0.8)
+        # at most the one substep that still fitted in the touching gap
+        assert abs(wrap(frozen.pose[2] - pressed[2])) <= 0.8 * 0.02 + 1e-9
+    with pytest.raises(ValueError, match="contact"):
+        Room(contact="bouncy")

@@ -2,8 +2,16 @@
 
 ``Room.step`` applies a velocity command for ``dt`` in substeps of at most ``substep`` seconds
 (6 mm / 0.02 rad at the velocity limits). Before each substep is accepted its pose is checked
-with a MuJoCo contact query; a substep that would penetrate anything stops the motion at the last
-free substep, so the robot never passes through or ends inside an obstacle.
+with a MuJoCo contact query, so the robot never passes through or ends inside an obstacle. What a
+substep that would penetrate does depends on ``contact``:
+
+- ``"create3"`` (default): like the Create 3 base of a TurtleBot 4, the bumper stops the push but
+  not the wheels: the translation of that substep is dropped and its rotation kept where the
+  footprint stays free (the footprint is round, so turning in place is free whenever standing
+  is), and a later substep that moves away (reversing, or forward after turning off the wall) is
+  taken. Odometry sees exactly that motion.
+- ``"freeze"``: the whole step stops at the last free substep, rotation included (the sim of the
+  first results; a robot touching anything could not turn).
 
 Collisions are counted as contact onsets: a blocked substep counts 1 unless the robot is still
 in the contact it made earlier. A contact lasts until the robot has moved out of the touching
@@ -28,16 +36,22 @@ from aifnav.sim.layout import ROOM_L, ROOM_W, items_for
 from aifnav.sim.robot import ContactQuery, Pose, WheelOdometry, unicycle_substeps, wrap
 from aifnav.sim.scene import ROBOT_RADIUS, build_model
 
+CONTACT_MODELS = ("create3", "freeze")
+
 
 class Room:
     """MuJoCo twin of the paper's room with a TurtleBot 4 in it."""
 
     def __init__(self, variant: str = "main", camera_hw: tuple[int, int] = CAMERA_HW,
-                 seed: int = 0, odom_noise: float = 0.02, substep: float = 0.02) -> None:
+                 seed: int = 0, odom_noise: float = 0.02, substep: float = 0.02,
+                 contact: str = "create3") -> None:
         import mujoco
 
         if substep <= 0:
             raise ValueError(f"substep must be positive, got {substep}")
+        if contact not in CONTACT_MODELS:
+            raise ValueError(f"contact must be one of {CONTACT_MODELS}, got {contact!r}")
+        self.contact = contact
         self.variant = variant
         self.items = items_for(variant)
         self.model = build_model(self.items)
@@ -93,22 +107,31 @@ class Room:
         v = min(max(v, MIN_LINEAR), MAX_LINEAR)
         w = min(max(w, -MAX_ANGULAR), MAX_ANGULAR)
         n = max(1, math.ceil(dt / self.substep - 1e-9))
-        pose, done, onsets = self.pose, 0, 0
-        for p in unicycle_substeps(self.pose, v, w, dt, n):
+        h = dt / n
+        pose, moved, turned, onsets = self.pose, 0, 0, 0
+        for _ in range(n):
+            p = unicycle_substeps(pose, v, w, h, 1)[0]
             d = self.query.min_dist(p)
             if d < 0.0:
                 if not self._in_contact:
                     onsets = 1
                 self._in_contact = True
-                break
-            pose, done = p, done + 1
+                if self.contact == "freeze":
+                    break
+                # the bumper stops the push; the wheels still turn the robot in place
+                q = (pose[0], pose[1], pose[2] + w * h)
+                if w != 0.0 and self.query.min_dist(q) >= 0.0:
+                    pose, turned = q, turned + 1
+                continue
+            pose, moved, turned = p, moved + 1, turned + 1
             if d >= self.query.margin:
                 self._in_contact = False
         self.pose = (pose[0], pose[1], wrap(pose[2]))
-        if done:
-            self.odometry.update(v, w, dt * done / n, done)
+        if turned:
+            # translation over ``moved`` of the ``turned`` substeps the robot rotated in
+            self.odometry.update(v * moved / turned, w, h * turned, turned)
         self.last_command = (v, w)
-        self.last_blocked = done < n
+        self.last_blocked = moved < n
         self.collisions += onsets
         self.steps += 1
         return onsets
