@@ -21,14 +21,14 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from aifnav import presets
-from services.policy.config import model_config
-from services.policy.registry import POLICIES
-from services.selector import efe
+from aifnav.models import efe
+from aifnav.models.policy.config import model_config
+from aifnav.models.policy.registry import POLICIES
+from aifnav.models.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
+from aifnav.models.worldmodel.feature import FeatureEncoder
+from aifnav.models.worldmodel.imagine import efe_terms
+from aifnav.models.worldmodel.registry import build_world_model
 from services.selector.service import SAMPLING
-from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
-from services.worldmodel.feature import FeatureEncoder
-from services.worldmodel.imagine import efe_terms
-from services.worldmodel.registry import build_world_model
 
 
 def sync(device: torch.device) -> None:

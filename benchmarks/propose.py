@@ -18,8 +18,8 @@ import numpy as np
 import torch
 
 from aifnav import protocol, transport
-from services.policy.config import model_config
-from services.policy.registry import POLICIES
+from aifnav.models.policy.config import model_config
+from aifnav.models.policy.registry import POLICIES
 
 
 def timed(fn, repeats: int) -> tuple[float, float]:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from services.selector.efe import MODES, combine, precision, select
+from aifnav.models.efe import MODES, combine, precision, select
 
 
 def test_precision_values():

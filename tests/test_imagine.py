@@ -6,12 +6,12 @@ from __future__ import annotations
 import pytest
 import torch
 
+from aifnav.models.worldmodel.belief import kl_categorical, sample_st
+from aifnav.models.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
+from aifnav.models.worldmodel.feature import FeatureEncoder, feature_mse
+from aifnav.models.worldmodel.imagine import draw_noise, efe_terms
+from aifnav.models.worldmodel.registry import build_world_model
 from aifnav.presets import apply_preset
-from services.worldmodel.belief import kl_categorical, sample_st
-from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
-from services.worldmodel.feature import FeatureEncoder, feature_mse
-from services.worldmodel.imagine import draw_noise, efe_terms
-from services.worldmodel.registry import build_world_model
 
 
 def setup(kind: str):
@@ -107,7 +107,7 @@ def test_image_tensor_matches_dataset_frames():
     import numpy as np
 
     from aifnav.data.dataset import resize
-    from services.worldmodel.imagine import image_tensor
+    from aifnav.models.worldmodel.imagine import image_tensor
 
     rgb = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
     x = image_tensor(rgb)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from aifnav import presets, protocol, transport
-from services.policy.actions import HIGH, LOW
-from services.policy.cem import CEMPolicy, cem
-from services.policy.config import CEMConfig, model_config
-from services.policy.registry import POLICIES, Policy
+from aifnav.models.policy.actions import HIGH, LOW
+from aifnav.models.policy.cem import CEMPolicy, cem
+from aifnav.models.policy.config import CEMConfig, model_config
+from aifnav.models.policy.registry import POLICIES, Policy
 from services.policy.service import efe_scorer
 from tests.policy_util import propose_request, serving, two_peers, wait_alive
 

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from aifnav import presets
-from services.policy.config import DiffusionConfig, model_config
-from services.policy.ddim import NoiseSchedule
-from services.policy.diffusion import DiffusionPolicy
-from services.policy.gsp import GaussianSamplingPolicy
+from aifnav.models.policy.config import DiffusionConfig, model_config
+from aifnav.models.policy.ddim import NoiseSchedule
+from aifnav.models.policy.diffusion import DiffusionPolicy
+from aifnav.models.policy.gsp import GaussianSamplingPolicy
 from tests.policy_util import images
 
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from aifnav.eval import policy as ev
-from services.policy.actions import integrate_unicycle
-from services.policy.train import train
+from aifnav.models.policy.actions import integrate_unicycle
+from aifnav.train.policy import train
 from tests.policy_util import make_dataset
 
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from aifnav.train.policy import PolicySamples, sample_indices, train
 from services.policy import checkpoint
-from services.policy.train import PolicySamples, sample_indices, train
 from tests.policy_util import images, make_dataset
 
 
@@ -31,7 +31,7 @@ def tiny_data(tmp_path_factory):
 
 def test_samples_stay_in_episode(tiny_data):
     from aifnav.data.dataset import Dataset
-    from services.policy.config import model_config
+    from aifnav.models.policy.config import model_config
 
     ds = Dataset.open(tiny_data)
     s = PolicySamples(ds, [1], model_config("diffusion", "tiny"))
@@ -95,8 +95,8 @@ def test_interrupted_save_is_detected(tiny_data, tmp_path):
 
 
 def test_ema_warmup_and_buffers():
-    from services.policy.config import model_config
-    from services.policy.gsp import GaussianSamplingPolicy
+    from aifnav.models.policy.config import model_config
+    from aifnav.models.policy.gsp import GaussianSamplingPolicy
 
     model = GaussianSamplingPolicy(model_config("gsp", "tiny"))
     ema = checkpoint.EMA(model, power=0.75, max_decay=0.9999)
@@ -122,8 +122,8 @@ def test_ema_warmup_and_buffers():
 
 
 def test_lr_schedule_warmup_cosine_and_time_limit():
-    from services.policy.config import TrainConfig
-    from services.policy.train import lr_at
+    from aifnav.models.policy.config import TrainConfig
+    from aifnav.train.policy import lr_at
 
     cfg = TrainConfig(lr=1.0, warmup_steps=10)
     assert lr_at(0, cfg, 110) == pytest.approx(0.1)

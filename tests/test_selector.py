@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from aifnav import protocol, transport
-from services.selector import efe
+from aifnav.models import efe
 from services.selector.service import Selector, SelectorConfig
 
 T_F, C = 64, 8

@@ -7,10 +7,10 @@ import argparse
 import pytest
 import torch
 
-from services.worldmodel import checkpoint
-from services.worldmodel.belief import Belief, kl_categorical, probs_from_logits, sample_st
-from services.worldmodel.config import RSSM_LAYERS, world_model_config
-from services.worldmodel.registry import WORLD_MODELS, WorldModel, build_world_model
+from aifnav.models import checkpoint
+from aifnav.models.worldmodel.belief import Belief, kl_categorical, probs_from_logits, sample_st
+from aifnav.models.worldmodel.config import RSSM_LAYERS, world_model_config
+from aifnav.models.worldmodel.registry import WORLD_MODELS, WorldModel, build_world_model
 
 KINDS = sorted(WORLD_MODELS)
 
@@ -187,7 +187,7 @@ def _train_args(data, out, kind="mtrssm", resume=False, updates=None):
 def test_train_cli_writes_checkpoint_curves_and_resumes(tmp_path):
     from worldmodel_util import make_dataset
 
-    from services.worldmodel import train
+    from aifnav.train import worldmodel as train
 
     data = make_dataset(tmp_path / "data")
     out = tmp_path / "mt"
@@ -208,7 +208,7 @@ def test_train_cli_writes_checkpoint_curves_and_resumes(tmp_path):
 def test_resume_equals_uninterrupted(tmp_path):
     from worldmodel_util import make_dataset
 
-    from services.worldmodel import train
+    from aifnav.train import worldmodel as train
 
     data = make_dataset(tmp_path / "data")
     train.run(_train_args(data, tmp_path / "a", kind="rssm", updates=4))

@@ -21,7 +21,7 @@ def test_eval_imagine_cli(tmp_path):
     from worldmodel_util import make_dataset
 
     from aifnav.eval import imagine
-    from services.worldmodel import train
+    from aifnav.train import worldmodel as train
 
     data = make_dataset(tmp_path / "data", episodes=3, steps=130, circle=True)
     cks = []

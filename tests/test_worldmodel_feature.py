@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
+from aifnav.models import checkpoint
+from aifnav.models.worldmodel.config import FEATURE_PRESETS, FeatureConfig
+from aifnav.models.worldmodel.feature import FeatureEncoder, feature_mse, odom_distance, spearman
 from aifnav.presets import apply_preset
-from services.worldmodel import checkpoint
-from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig
-from services.worldmodel.feature import FeatureEncoder, feature_mse, odom_distance, spearman
 
 
 def test_paper_and_cpu_shapes():
@@ -41,7 +41,7 @@ def test_spearman():
 def test_train_feature_cli_tiny(tmp_path):
     from worldmodel_util import make_dataset
 
-    from services.worldmodel import train_feature
+    from aifnav.train import feature as train_feature
 
     data = make_dataset(tmp_path / "data")
     out = tmp_path / "f"
@@ -63,7 +63,7 @@ def test_pairs_stay_inside_one_episode(tmp_path):
     from worldmodel_util import make_dataset
 
     from aifnav.data.dataset import Dataset
-    from services.worldmodel.train_feature import sample_pairs
+    from aifnav.train.feature import sample_pairs
 
     ds = Dataset.open(make_dataset(tmp_path / "x", episodes=3, steps=30))
     a, b = sample_pairs(ds, [0, 1, 2], 2000, 10, np.random.default_rng(0))

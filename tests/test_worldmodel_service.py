@@ -13,10 +13,10 @@ import zenoh
 from conftest import wait_alive
 
 from aifnav import presets, protocol, transport
-from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
-from services.worldmodel.engine import Engine
-from services.worldmodel.feature import FeatureEncoder
-from services.worldmodel.registry import build_world_model
+from aifnav.models.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
+from aifnav.models.worldmodel.engine import Engine
+from aifnav.models.worldmodel.feature import FeatureEncoder
+from aifnav.models.worldmodel.registry import build_world_model
 from services.worldmodel.service import WorldModelService
 
 BLOCK = zenoh.CongestionControl.BLOCK

@@ -27,9 +27,9 @@ def turn_candidate(t_f: int = 64, dt: float = 0.2) -> np.ndarray:
 def main() -> None:
     import torch
 
+    from aifnav.models.worldmodel.engine import Engine
     from aifnav.sim.patterns import PATTERNS
     from aifnav.sim.room import Room
-    from services.worldmodel.engine import Engine
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--models", default="models")

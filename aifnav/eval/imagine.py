@@ -56,7 +56,7 @@ def rollout(model, frames, actions, starts, observe: int, imagine: int, seed: in
     import numpy as np
     import torch
 
-    from services.worldmodel.train import load_batch
+    from aifnav.train.worldmodel import load_batch
 
     length = observe + imagine
     images, acts = load_batch(frames, actions, [(s, s + length) for s in starts])
@@ -241,8 +241,8 @@ def run(args: argparse.Namespace) -> int:
 
     from aifnav.data.dataset import Dataset
     from aifnav.data.windows import split_episodes
-    from services.worldmodel import checkpoint
-    from services.worldmodel.registry import core_parameters, count_parameters
+    from aifnav.models import checkpoint
+    from aifnav.models.worldmodel.registry import core_parameters, count_parameters
 
     torch.set_num_threads(args.threads)
     out = Path(args.out)

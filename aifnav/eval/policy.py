@@ -81,7 +81,7 @@ def image_use(policy, ds, frames: np.ndarray, hw, num: int, n_frames: int = 60,
     vs. the pair of another random held-out frame (same past actions). Equal values mean the
     candidates ignore the images. (A loss gap would understate this for ε-prediction, whose loss
     barely depends on the condition at high noise.)"""
-    from services.policy.actions import integrate_unicycle
+    from aifnav.models.policy.actions import integrate_unicycle
 
     imgs_all = ds.frames(hw)
     rng = np.random.default_rng(seed)
@@ -222,7 +222,7 @@ def draw(out: Path, ds, scenes: dict[str, int], results: dict, geometry, hw) -> 
 
 def evaluate(ds, policies: dict, frames: np.ndarray, scenes: dict[str, int], num: int,
              diversity_frames: int, seed: int, hw, geometry=None) -> tuple[dict, dict]:
-    from services.policy.actions import integrate_unicycle
+    from aifnav.models.policy.actions import integrate_unicycle
 
     imgs_all = ds.frames(hw)
     has_gt = ds.pose_gt is not None

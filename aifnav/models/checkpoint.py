@@ -20,7 +20,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from aifnav.atomic import write_atomic
-from services.worldmodel.config import FeatureConfig, WorldModelConfig
+from aifnav.models.worldmodel.config import FeatureConfig, WorldModelConfig
 
 
 def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], str]:
@@ -97,7 +97,7 @@ def load_optimizer(ckpt: str | Path, optimizer: torch.optim.Optimizer) -> None:
 
 def load_world_model(ckpt: str | Path, device: str = "cpu") -> torch.nn.Module:
     """The world model stored in ``ckpt`` (any kind of the registry), in eval mode."""
-    from services.worldmodel.registry import build_world_model
+    from aifnav.models.worldmodel.registry import build_world_model
 
     info = read_info(ckpt)
     model = build_world_model(WorldModelConfig.model_validate(info["model"]))
@@ -107,7 +107,7 @@ def load_world_model(ckpt: str | Path, device: str = "cpu") -> torch.nn.Module:
 
 def load_feature(ckpt: str | Path, device: str = "cpu") -> torch.nn.Module:
     """The feature encoder f stored in ``ckpt``, in eval mode."""
-    from services.worldmodel.feature import FeatureEncoder
+    from aifnav.models.worldmodel.feature import FeatureEncoder
 
     info = read_info(ckpt)
     model = FeatureEncoder(FeatureConfig.model_validate(info["model"]))

@@ -49,7 +49,7 @@ def evaluate(model, frames, ds, a, b, heading: float, batch: int = 256) -> dict:
     import numpy as np
     import torch
 
-    from services.worldmodel.feature import feature_mse, odom_distance, spearman
+    from aifnav.models.worldmodel.feature import feature_mse, odom_distance, spearman
 
     model.eval()
     out = []
@@ -86,16 +86,16 @@ def run(args: argparse.Namespace) -> int:
     from aifnav import presets
     from aifnav.data.dataset import Dataset
     from aifnav.data.windows import split_episodes
-    from services.worldmodel import checkpoint
-    from services.worldmodel.config import (
+    from aifnav.models import checkpoint
+    from aifnav.models.worldmodel.config import (
         FEATURE_PRESETS,
         FEATURE_TRAIN_PRESETS,
         FeatureConfig,
         FeatureTrainConfig,
     )
-    from services.worldmodel.feature import FeatureEncoder, feature_mse, odom_distance
-    from services.worldmodel.registry import count_parameters
-    from services.worldmodel.train import plot_curves, read_csv, write_csv
+    from aifnav.models.worldmodel.feature import FeatureEncoder, feature_mse, odom_distance
+    from aifnav.models.worldmodel.registry import count_parameters
+    from aifnav.train.worldmodel import plot_curves, read_csv, write_csv
 
     torch.set_num_threads(args.threads)
     out = Path(args.out)

@@ -184,9 +184,9 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
 
     from aifnav.data.dataset import Dataset
     from aifnav.data.windows import split_episodes
+    from aifnav.models.policy.config import model_config, train_config
+    from aifnav.models.policy.registry import POLICIES
     from services.policy import checkpoint
-    from services.policy.config import model_config, train_config
-    from services.policy.registry import POLICIES
 
     out = Path(out)
     if resume:

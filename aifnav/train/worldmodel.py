@@ -115,14 +115,14 @@ def run(args: argparse.Namespace) -> int:
     from aifnav import presets
     from aifnav.data.dataset import Dataset
     from aifnav.data.windows import WindowView, split_episodes
-    from services.worldmodel import checkpoint
-    from services.worldmodel.config import (
+    from aifnav.models import checkpoint
+    from aifnav.models.worldmodel.config import (
         WORLD_MODEL_TRAIN_PRESETS,
         WorldModelConfig,
         WorldModelTrainConfig,
         world_model_config,
     )
-    from services.worldmodel.registry import build_world_model, count_parameters
+    from aifnav.models.worldmodel.registry import build_world_model, count_parameters
 
     torch.set_num_threads(args.threads)
     out = Path(args.out)

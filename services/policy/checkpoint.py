@@ -25,7 +25,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from aifnav.atomic import write_atomic
-from services.policy.config import CONFIGS
+from aifnav.models.policy.config import CONFIGS
 
 FORMAT = "aifnav-policy"
 VERSION = 1
@@ -146,7 +146,7 @@ def load_state(path: str | Path, which: str = "ema") -> tuple[dict, dict[str, to
 
 def load_policy(path: str | Path, device: str = "cpu", which: str = "ema"):
     """A trained diffusion policy or GSP from its checkpoint, in eval mode."""
-    from services.policy.registry import POLICIES
+    from aifnav.models.policy.registry import POLICIES
 
     meta, weights = load_state(path, which)
     cfg = CONFIGS[meta["kind"]].model_validate(meta["config"])

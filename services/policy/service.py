@@ -87,7 +87,7 @@ def serve(session, robot: str, policy, stop: transport.StopFlag) -> None:
 
 def efe_scorer(session, robot: str, M: int, N: int, timeout: float, mode: str = "full"):
     """CEM's scorer: candidates (C, T_F, 2), n → G (C,) from the world model's EFE terms."""
-    from services.selector import efe
+    from aifnav.models import efe
 
     def score(candidates: np.ndarray, n: int) -> np.ndarray:
         req = protocol.EfeRequest(candidates=np.asarray(candidates, np.float32), M=M, N=N)
@@ -104,9 +104,9 @@ def efe_scorer(session, robot: str, M: int, N: int, timeout: float, mode: str = 
 def build_policy(args: argparse.Namespace, session):
     """The policy the flags ask for, loaded now (never at import)."""
     if args.kind == "cem":
-        from services.policy.cem import CEMPolicy
+        from aifnav.models.policy.cem import CEMPolicy
+        from aifnav.models.policy.config import CEMConfig, model_config
         from services.policy.checkpoint import read_meta
-        from services.policy.config import CEMConfig, model_config
 
         cfg = (CEMConfig.model_validate(read_meta(args.checkpoint)["config"]) if args.checkpoint
                else model_config("cem", args.preset))

@@ -26,7 +26,7 @@ from pydantic import BaseModel, Field
 
 from aifnav import presets, protocol, transport
 from aifnav.episodes import EpisodeGate
-from services.selector import efe
+from aifnav.models import efe
 
 log = logging.getLogger("aifnav.selector")
 

@@ -29,7 +29,7 @@ log = logging.getLogger("aifnav.worldmodel")
 
 @dataclass
 class RobotState:
-    belief: object = None  # services.worldmodel.belief.Belief, batch 1
+    belief: object = None  # aifnav.models.worldmodel.belief.Belief, batch 1
     step: int = -1
     gate: EpisodeGate = field(default_factory=EpisodeGate)  # current None: just started
     goal_feature: object = None  # (D,) tensor
@@ -193,7 +193,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.worldmodel.engine import Engine
+    from aifnav.models.worldmodel.engine import Engine
 
     engine = Engine.load(args.checkpoint, args.feature, args.device, args.threads)
     if engine.kind != args.model:

@@ -18,8 +18,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from services.policy.actions import HIGH, LOW, check_past
-from services.policy.config import CEMConfig
+from aifnav.models.policy.actions import HIGH, LOW, check_past
+from aifnav.models.policy.config import CEMConfig
 
 ScoreFn = Callable[[np.ndarray], np.ndarray]  # candidates (C, T_F, 2) → G (C,)
 EfeScorer = Callable[[np.ndarray, int], np.ndarray]  # (candidates, iteration n) → G (C,)

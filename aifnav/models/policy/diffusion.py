@@ -32,11 +32,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.policy.actions import ActionNormalizer, clip_velocity, propose_inputs
-from services.policy.config import DiffusionConfig
-from services.policy.ddim import NoiseSchedule
-from services.policy.obs_encoder import ObsEncoder
-from services.policy.unet1d import ConditionalUnet1D
+from aifnav.models.policy.actions import ActionNormalizer, clip_velocity, propose_inputs
+from aifnav.models.policy.config import DiffusionConfig
+from aifnav.models.policy.ddim import NoiseSchedule
+from aifnav.models.policy.obs_encoder import ObsEncoder
+from aifnav.models.policy.unet1d import ConditionalUnet1D
 
 
 def make_generator(seed: int | None) -> torch.Generator:

@@ -16,10 +16,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.policy.actions import ActionNormalizer, clip_velocity, propose_inputs
-from services.policy.config import GSPConfig
-from services.policy.diffusion import make_generator
-from services.policy.obs_encoder import ObsEncoder
+from aifnav.models.policy.actions import ActionNormalizer, clip_velocity, propose_inputs
+from aifnav.models.policy.config import GSPConfig
+from aifnav.models.policy.diffusion import make_generator
+from aifnav.models.policy.obs_encoder import ObsEncoder
 
 
 class GaussianSamplingPolicy(nn.Module):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from services.policy.config import ObsEncoderFields
+from aifnav.models.policy.config import ObsEncoderFields
 
 
 class SpatialSoftmax(nn.Module):

@@ -11,9 +11,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from services.policy.cem import CEMPolicy
-from services.policy.diffusion import DiffusionPolicy
-from services.policy.gsp import GaussianSamplingPolicy
+from aifnav.models.policy.cem import CEMPolicy
+from aifnav.models.policy.diffusion import DiffusionPolicy
+from aifnav.models.policy.gsp import GaussianSamplingPolicy
 
 
 @runtime_checkable

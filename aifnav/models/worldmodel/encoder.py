@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from services.worldmodel.config import WorldModelConfig
+from aifnav.models.worldmodel.config import WorldModelConfig
 
 
 class Encoder(nn.Module):

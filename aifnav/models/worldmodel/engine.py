@@ -12,9 +12,9 @@ import numpy as np
 import torch
 
 from aifnav.data.dataset import resize
-from services.worldmodel.belief import Belief
-from services.worldmodel.checkpoint import load_feature, load_world_model
-from services.worldmodel.imagine import efe_terms
+from aifnav.models.checkpoint import load_feature, load_world_model
+from aifnav.models.worldmodel.belief import Belief
+from aifnav.models.worldmodel.imagine import efe_terms
 
 
 def pick_device(device: str) -> torch.device:

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.worldmodel.config import FeatureConfig
+from aifnav.models.worldmodel.config import FeatureConfig
 
 
 class FeatureEncoder(nn.Module):

@@ -33,8 +33,8 @@ from typing import NamedTuple
 
 import torch
 
-from services.worldmodel.belief import Belief, kl_categorical, sample_st
-from services.worldmodel.feature import feature_mse
+from aifnav.models.worldmodel.belief import Belief, kl_categorical, sample_st
+from aifnav.models.worldmodel.feature import feature_mse
 
 
 def image_tensor(rgb, hw: tuple[int, int] = (60, 80)) -> torch.Tensor:

@@ -39,7 +39,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from services.worldmodel.belief import (
+from aifnav.models.worldmodel.belief import (
     Belief,
     imagine_step,
     kl_categorical,
@@ -50,9 +50,9 @@ from services.worldmodel.belief import (
     sample_st,
     stack_beliefs,
 )
-from services.worldmodel.config import WorldModelConfig
-from services.worldmodel.decoder import Decoder
-from services.worldmodel.encoder import Encoder
+from aifnav.models.worldmodel.config import WorldModelConfig
+from aifnav.models.worldmodel.decoder import Decoder
+from aifnav.models.worldmodel.encoder import Encoder
 
 
 def mlp(i: int, h: int, o: int) -> nn.Sequential:

@@ -20,10 +20,10 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-from services.worldmodel.belief import Belief, imagine_step, observe_step, recon_loss  # noqa: F401
-from services.worldmodel.config import WorldModelConfig
-from services.worldmodel.mtrssm import MTRSSM
-from services.worldmodel.rssm import RSSM
+from aifnav.models.worldmodel.belief import Belief, imagine_step, observe_step, recon_loss  # noqa: F401
+from aifnav.models.worldmodel.config import WorldModelConfig
+from aifnav.models.worldmodel.mtrssm import MTRSSM
+from aifnav.models.worldmodel.rssm import RSSM
 
 
 @runtime_checkable

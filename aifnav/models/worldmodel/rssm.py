@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from services.worldmodel.belief import (
+from aifnav.models.worldmodel.belief import (
     Belief,
     imagine_step,
     kl_loss,
@@ -26,10 +26,10 @@ from services.worldmodel.belief import (
     recon_loss,
     stack_beliefs,
 )
-from services.worldmodel.config import WorldModelConfig
-from services.worldmodel.decoder import Decoder
-from services.worldmodel.encoder import Encoder
-from services.worldmodel.mtrssm import mlp
+from aifnav.models.worldmodel.config import WorldModelConfig
+from aifnav.models.worldmodel.decoder import Decoder
+from aifnav.models.worldmodel.encoder import Encoder
+from aifnav.models.worldmodel.mtrssm import mlp
 
 
 class RSSM(nn.Module):
