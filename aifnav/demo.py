@@ -15,7 +15,20 @@ import threading
 import time
 from pathlib import Path
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from PIL import Image
+
+from aifnav import transport
+from aifnav.eval.nav import in_goal_fn, plot_trial
+from aifnav.eval.trial import TrialSpec, render_goal, run_trial
+from aifnav.sim.patterns import CASES, PATTERNS
+from aifnav.stack import METHODS, Stack
+
+# the demo talks to the services it starts exactly as a user would: the client is its one service
+# import (the exception the import-graph test names)
+from services.client.service import Client
 
 log = logging.getLogger("aifnav.demo")
 
@@ -32,11 +45,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 def plot_values(reports: list[dict], out: Path) -> None:
     """Epistemic and extrinsic value of the chosen candidate per decision, with the precision."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     if not reports:
         return
     n = [r["n"] for r in reports]
@@ -62,8 +71,6 @@ def plot_values(reports: list[dict], out: Path) -> None:
 def write_gif(frames: list[np.ndarray], out: Path, every: int = 2,
               size: tuple[int, int] = (160, 120)) -> None:
     """Every ``every``-th camera frame at ``size`` (w, h): a 1000-step episode stays ~2 MB."""
-    from PIL import Image
-
     imgs = [Image.fromarray(f).resize(size) for f in frames[::every]]
     if imgs:
         imgs[0].save(out, save_all=True, append_images=imgs[1:], duration=int(200 * every),
@@ -71,13 +78,6 @@ def write_gif(frames: list[np.ndarray], out: Path, every: int = 2,
 
 
 def run(args: argparse.Namespace) -> int:
-    from aifnav import transport
-    from aifnav.eval.nav import in_goal_fn, plot_trial
-    from aifnav.eval.trial import TrialSpec, render_goal, run_trial
-    from aifnav.sim.patterns import CASES, PATTERNS
-    from aifnav.stack import METHODS, Stack
-    from services.client.service import Client
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     case = (next(c for c in CASES if c.exploration) if args.case is None
@@ -85,10 +85,7 @@ def run(args: argparse.Namespace) -> int:
     s, g = PATTERNS[case.start], PATTERNS[case.goal]
     spec = TrialSpec(str(case.case_id), (s.x, s.y, s.yaw), (g.x, g.y, g.yaw), case.exploration,
                      goal_pattern=case.goal, episode=1)
-    stack_spec = METHODS[args.method]
-    stack_spec.seed = args.seed
-    if args.models:
-        stack_spec.models = Path(args.models)
+    stack_spec = METHODS[args.method].with_(seed=args.seed, models=args.models)
     t0 = time.monotonic()
     print(f"demo: case {case.case_id} — start pattern {case.start} ({s.name}), goal pattern "
           f"{case.goal} ({g.name}); logs in {out / 'logs'}", flush=True)
@@ -100,10 +97,8 @@ def run(args: argparse.Namespace) -> int:
             with lock:
                 frames.append(obs.image.to_array())
 
-    import zenoh
-
-    with Stack(stack_spec, out / "logs") as stack:
-        session = zenoh.open(transport.local_config(connect=stack.endpoint, mode="client"))
+    with Stack(stack_spec, out / "logs") as stack, transport.open_session(
+            transport.local_config(connect=stack.endpoint, mode="client")) as session:
         client = Client(session)
         try:
             client.wait_for(["bridge", "policy", "worldmodel", "selector"], timeout=300)
@@ -112,13 +107,10 @@ def run(args: argparse.Namespace) -> int:
             result = run_trial(client, spec, goal_rgb, args.max_steps, in_goal_fn(spec))
         finally:
             client.close()
-            session.close()
     plot_trial(result, out / "trajectory.png")
     plot_values(result.reports, out / "values.png")
     with lock:
         write_gif(frames, out / "camera.gif")
-    from PIL import Image
-
     Image.fromarray(goal_rgb).save(out / "goal.png")
     summary = {**result.row(), "wall_s_total": time.monotonic() - t0,
                "decisions": result.reports}

@@ -1,8 +1,11 @@
-"""Numbers shared across services (DESIGN §6) and the preset machinery.
+"""Every preset in one place: the numbers the services share (DESIGN §6), each component's
+``cpu`` / ``tiny`` overlay, and :func:`apply_preset`, the one way an overlay is applied.
 
-Each component keeps its own typed config beside its code (``services/<svc>/config.py``) with the
-paper's values as defaults and a small ``cpu`` / ``tiny`` overlay; this module holds what several
-services must agree on, and :func:`apply_preset`, the one way an overlay is applied.
+The typed configs live beside their models (``aifnav/models/<model>/config.py``) with the paper's
+values as defaults; an overlay here lists only the fields a preset changes. Why each ``cpu``
+deviation was made (measured costs) is written in the docstring of the config it overlays. No
+overlay for ``paper``: it is the defaults. Pure data: this module imports nothing of the project,
+so anything may read it.
 """
 
 from __future__ import annotations
@@ -35,3 +38,80 @@ def apply_preset(base: C, overlays: dict[str, dict], preset: str) -> C:
         raise ValueError(f"preset must be one of {PRESET_NAMES}, got {preset!r}")
     overlay = overlays.get(preset, {})
     return type(base).model_validate({**base.model_dump(), **overlay})
+
+
+# ------------------------------------------------------------------ world models (Table I)
+# overlays of ``WorldModelConfig`` (reasons: ``aifnav.models.worldmodel.config``)
+WORLD_MODEL_PRESETS: dict[str, dict] = {
+    "cpu": {"enc_channels": (8, 16, 32), "dec_channels": 8, "dec_res_blocks": 4},
+    "tiny": {"enc_channels": (4, 4, 8), "embed_dim": 16, "dec_channels": 4, "dec_res_blocks": 1,
+             "dec_seed_channels": 8, "d_h": 8, "d_l": 16, "s_h": (2, 3), "s_l": (3, 4),
+             "hidden": 16, "tau_h": 8.0, "tau_l": 2.0},
+}
+
+# GRU widths of the RSSM kinds per preset (default: ``config.RSSM_LAYERS``); the tiny RSSMs stay
+# tiny too
+RSSM_LAYER_PRESETS: dict[str, dict[str, tuple[int, ...]]] = {
+    "tiny": {"rssm": (16,), "rssm2": (8, 8), "rssm3": (8, 8, 8), "rssm-large": (32,)},
+}
+
+# overlays of ``WorldModelTrainConfig``
+WORLD_MODEL_TRAIN_PRESETS: dict[str, dict] = {
+    "cpu": {"batch_size": 8, "updates": 1100, "lr": 1e-3, "ckpt_every": 100},
+    "tiny": {"batch_size": 2, "seq_len": 20, "tbptt": 10, "updates": 4, "lr": 1e-3,
+             "ckpt_every": 2},
+}
+
+# ------------------------------------------------------------------ feature encoder f
+# overlays of ``FeatureConfig`` and ``FeatureTrainConfig``
+FEATURE_PRESETS: dict[str, dict] = {
+    "cpu": {"hidden": 256, "pool_hw": (4, 5)},
+    "tiny": {"channels": (4, 4, 8), "hidden": 16, "out_dim": 8, "pool_hw": (2, 2)},
+}
+
+FEATURE_TRAIN_PRESETS: dict[str, dict] = {
+    "cpu": {"batch_size": 64, "updates": 6000, "lr": 1e-3},
+    "tiny": {"batch_size": 8, "updates": 4, "lr": 1e-3, "max_gap": 20, "eval_pairs": 50,
+             "ckpt_every": 2},
+}
+
+# ------------------------------------------------------------------ policies
+# kind → preset → overlay of its config (reasons: ``aifnav.models.policy.config``)
+POLICY_PRESETS: dict[str, dict[str, dict]] = {
+    "diffusion": {
+        "cpu": {"down_dims": (32, 64, 128), "step_embed_dim": 64},
+        "tiny": {"enc_channels": (4, 4, 8), "keypoints": 4, "down_dims": (8, 16),
+                 "step_embed_dim": 8, "n_groups": 4},
+    },
+    "gsp": {
+        "cpu": {"hidden": (256, 256)},
+        "tiny": {"enc_channels": (4, 4, 8), "keypoints": 4, "hidden": (16,)},
+    },
+    "cem": {
+        "cpu": {"M": 2, "N": 2},
+        "tiny": {"samples": 20, "iterations": 5, "M": 1, "N": 1},
+    },
+}
+
+# kind → preset → overlay of the policy ``TrainConfig``; the kinds here are the trainable ones
+POLICY_TRAIN_PRESETS: dict[str, dict[str, dict]] = {
+    "diffusion": {
+        "cpu": {"batch_size": 64, "epochs": 200, "lr": 1e-3, "warmup_steps": 100,
+                "noise_draws": 4, "max_minutes": 15.0},
+        "tiny": {"batch_size": 4, "epochs": 2, "lr": 1e-3, "warmup_steps": 0,
+                 "ckpt_every": 1},
+    },
+    "gsp": {
+        "cpu": {"batch_size": 64, "epochs": 300, "lr": 1e-3, "warmup_steps": 100,
+                "max_minutes": 15.0},
+        "tiny": {"batch_size": 4, "epochs": 2, "lr": 1e-3, "warmup_steps": 0,
+                 "ckpt_every": 1},
+    },
+}
+
+# ------------------------------------------------------------------ selector
+# EFE sampling (M, N) per preset. ``cpu``: M = N = 5 → 2 × 2, since one decision costs
+# 8 × M × N × 64 decode + encode + f passes (≈ 0.6 ms each here at the cpu world-model width):
+# 12,800 passes (≈ 8 s) would not fit the 6.4 s a plan lasts, 2,048 (≈ 1.3 s) do, and both levels
+# are still sampled.
+EFE_SAMPLING: dict[str, tuple[int, int]] = {"paper": (5, 5), "cpu": (2, 2), "tiny": (1, 2)}

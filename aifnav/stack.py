@@ -13,7 +13,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -36,7 +36,14 @@ class StackSpec:
     seed: int = 0
     extra: dict[str, list[str]] = field(default_factory=dict)  # service → extra flags
 
+    def with_(self, models: str | Path | None = None, **changes) -> StackSpec:
+        """A copy with ``changes`` (``models`` None: keep this one's): METHODS stays untouched."""
+        if models is not None:
+            changes["models"] = Path(models)
+        return replace(self, **changes)
 
+
+# the methods of the paper's tables; read-only: take a changed copy with ``StackSpec.with_``
 METHODS: dict[str, StackSpec] = {
     "ours": StackSpec(),
     "only-extrinsic": StackSpec(mode="only-extrinsic"),

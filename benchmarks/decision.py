@@ -24,11 +24,10 @@ from aifnav import presets
 from aifnav.models import efe
 from aifnav.models.policy.config import model_config
 from aifnav.models.policy.registry import POLICIES
-from aifnav.models.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
+from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
 from aifnav.models.worldmodel.feature import FeatureEncoder
 from aifnav.models.worldmodel.imagine import efe_terms
 from aifnav.models.worldmodel.registry import build_world_model
-from services.selector.service import SAMPLING
 
 
 def sync(device: torch.device) -> None:
@@ -51,7 +50,7 @@ def matmul_rate(device: torch.device, n: int = 2048, repeats: int = 5) -> float:
 
 def build(preset: str, device: torch.device):
     wm = build_world_model(world_model_config("mtrssm", preset)).to(device).eval()
-    fcfg = presets.apply_preset(FeatureConfig(), FEATURE_PRESETS, preset)
+    fcfg = presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, preset)
     feature = FeatureEncoder(fcfg).to(device).eval()
     policy = POLICIES["diffusion"](model_config("diffusion", preset)).to(device).eval()
     return wm, feature, policy
@@ -102,7 +101,7 @@ def main() -> None:
     print(header)
     print("-" * len(header))
     for preset in args.presets:
-        M, N = SAMPLING[preset]
+        M, N = presets.EFE_SAMPLING[preset]
         with torch.inference_mode():
             wm, feature, policy = build(preset, device)
             decision(wm, feature, policy, M, N, device)  # warm-up

@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from aifnav.models.worldmodel.belief import kl_categorical, sample_st
-from aifnav.models.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
+from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
 from aifnav.models.worldmodel.feature import FeatureEncoder, feature_mse
 from aifnav.models.worldmodel.imagine import draw_noise, efe_terms
 from aifnav.models.worldmodel.registry import build_world_model
-from aifnav.presets import apply_preset
+from aifnav.presets import FEATURE_PRESETS, apply_preset
 
 
 def setup(kind: str):
@@ -107,7 +107,7 @@ def test_image_tensor_matches_dataset_frames():
     import numpy as np
 
     from aifnav.data.dataset import resize
-    from aifnav.models.worldmodel.imagine import image_tensor
+    from aifnav.models.worldmodel.engine import image_tensor
 
     rgb = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
     x = image_tensor(rgb)

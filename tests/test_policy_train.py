@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+from aifnav.models import checkpoint
+from aifnav.train.loop import EMA
 from aifnav.train.policy import PolicySamples, sample_indices, train
-from services.policy import checkpoint
 from tests.policy_util import images, make_dataset
 
 
@@ -99,7 +100,7 @@ def test_ema_warmup_and_buffers():
     from aifnav.models.policy.gsp import GaussianSamplingPolicy
 
     model = GaussianSamplingPolicy(model_config("gsp", "tiny"))
-    ema = checkpoint.EMA(model, power=0.75, max_decay=0.9999)
+    ema = EMA(model, power=0.75, max_decay=0.9999)
     assert ema.decay() == 0.0  # the first update copies the weights
     ema.step = 1000
     assert ema.decay() == pytest.approx(1 - 1001 ** -0.75)

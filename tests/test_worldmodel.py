@@ -11,6 +11,7 @@ from aifnav.models import checkpoint
 from aifnav.models.worldmodel.belief import Belief, kl_categorical, probs_from_logits, sample_st
 from aifnav.models.worldmodel.config import RSSM_LAYERS, world_model_config
 from aifnav.models.worldmodel.registry import WORLD_MODELS, WorldModel, build_world_model
+from aifnav.train.loop import read_csv
 
 KINDS = sorted(WORLD_MODELS)
 
@@ -158,7 +159,7 @@ def test_save_load_round_trip_is_exact(kind, tmp_path):
     b = m.initial(1)
     with torch.no_grad():
         assert torch.equal(m.decode(b), m2.decode(b))
-    assert checkpoint.read_info(tmp_path)["step"] == 7
+    assert checkpoint.read_meta(tmp_path)["step"] == 7
 
 
 def test_interrupted_save_is_detected(tmp_path):
@@ -192,14 +193,14 @@ def test_train_cli_writes_checkpoint_curves_and_resumes(tmp_path):
     data = make_dataset(tmp_path / "data")
     out = tmp_path / "mt"
     assert train.run(_train_args(data, out)) == 0
-    info = checkpoint.read_info(out)
+    info = checkpoint.read_meta(out)
     assert info["step"] == 4 and info["kind"] == "mtrssm"
-    for name in ("model.safetensors", "train_state.safetensors", "loss.csv", "loss.png"):
+    for name in ("model.safetensors", "optimizer.safetensors", "loss.csv", "loss.png"):
         assert (out / name).is_file(), name
     before = checkpoint.load_world_model(out).state_dict()
     assert train.run(_train_args(data, out, resume=True, updates=6)) == 0
-    assert checkpoint.read_info(out)["step"] == 6
-    rows = train.read_csv(out / "loss.csv", 10**9)
+    assert checkpoint.read_meta(out)["step"] == 6
+    rows = read_csv(out / "loss.csv", 10**9)
     assert [int(r["step"]) for r in rows] == list(range(1, 7))
     after = checkpoint.load_world_model(out).state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from aifnav.models import checkpoint
-from aifnav.models.worldmodel.config import FEATURE_PRESETS, FeatureConfig
+from aifnav.models.worldmodel.config import FeatureConfig
 from aifnav.models.worldmodel.feature import FeatureEncoder, feature_mse, odom_distance, spearman
-from aifnav.presets import apply_preset
+from aifnav.presets import FEATURE_PRESETS, apply_preset
 
 
 def test_paper_and_cpu_shapes():
@@ -48,7 +48,7 @@ def test_train_feature_cli_tiny(tmp_path):
     args = argparse.Namespace(data=str(data), preset="tiny", out=str(out), resume=False,
                               updates=None, threads=1)
     assert train_feature.run(args) == 0
-    info = checkpoint.read_info(out)
+    info = checkpoint.read_meta(out)
     assert info["kind"] == "feature" and info["step"] == 4
     assert -1.0 <= info["eval"]["spearman_odom"] <= 1.0 and "spearman_pose_gt" in info["eval"]
     assert (out / "loss.png").is_file() and (out / "loss.csv").is_file()
@@ -56,7 +56,7 @@ def test_train_feature_cli_tiny(tmp_path):
     assert f(torch.rand(1, 3, 60, 80)).shape == (1, f.cfg.out_dim)
     args.resume, args.updates = True, 6
     assert train_feature.run(args) == 0
-    assert checkpoint.read_info(out)["step"] == 6
+    assert checkpoint.read_meta(out)["step"] == 6
 
 
 def test_pairs_stay_inside_one_episode(tmp_path):

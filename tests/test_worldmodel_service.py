@@ -13,7 +13,7 @@ import zenoh
 from conftest import wait_alive
 
 from aifnav import presets, protocol, transport
-from aifnav.models.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
+from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
 from aifnav.models.worldmodel.engine import Engine
 from aifnav.models.worldmodel.feature import FeatureEncoder
 from aifnav.models.worldmodel.registry import build_world_model
@@ -25,7 +25,7 @@ BLOCK = zenoh.CongestionControl.BLOCK
 def _engine():
     torch.manual_seed(0)
     wm = build_world_model(world_model_config("mtrssm", "tiny"))
-    f = FeatureEncoder(presets.apply_preset(FeatureConfig(), FEATURE_PRESETS, "tiny"))
+    f = FeatureEncoder(presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, "tiny"))
     return Engine(wm, f, torch.device("cpu"))
 
 

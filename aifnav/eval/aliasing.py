@@ -17,6 +17,11 @@ import math
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from aifnav.models.worldmodel.engine import Engine
+from aifnav.sim.patterns import PATTERNS
+from aifnav.sim.room import Room
 
 
 def turn_candidate(t_f: int = 64, dt: float = 0.2) -> np.ndarray:
@@ -25,12 +30,6 @@ def turn_candidate(t_f: int = 64, dt: float = 0.2) -> np.ndarray:
 
 
 def main() -> None:
-    import torch
-
-    from aifnav.models.worldmodel.engine import Engine
-    from aifnav.sim.patterns import PATTERNS
-    from aifnav.sim.room import Room
-
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--models", default="models")
     p.add_argument("--model", default="mtrssm")

@@ -25,6 +25,19 @@ import logging
 import time
 from pathlib import Path
 
+import cv2
+import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+from aifnav.data.dataset import Dataset
+from aifnav.data.windows import split_episodes
+from aifnav.models import checkpoint
+from aifnav.models.worldmodel.registry import core_parameters, count_parameters
+from aifnav.train.worldmodel import load_batch
+
 log = logging.getLogger(__name__)
 
 
@@ -53,10 +66,6 @@ def rollout(model, frames, actions, starts, observe: int, imagine: int, seed: in
     (and u^h) of the next sequence — an ablation that shows whether z^h carries information
     about *this* sequence that imagination uses.
     """
-    import numpy as np
-    import torch
-
-    from aifnav.train.worldmodel import load_batch
 
     length = observe + imagine
     images, acts = load_batch(frames, actions, [(s, s + length) for s in starts])
@@ -80,8 +89,6 @@ def rollout(model, frames, actions, starts, observe: int, imagine: int, seed: in
 
 def frame_metrics(real, pred):
     """SSIM and PSNR per (sequence, step): two (S, T) arrays."""
-    import numpy as np
-    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
     s, t = real.shape[:2]
     ssim, psnr = np.zeros((s, t)), np.zeros((s, t))
@@ -98,8 +105,6 @@ def frame_metrics(real, pred):
 
 def ms_per_image(model, batch: int = 200) -> dict:
     """Inference ms per 60×80 image of decode and encode at this thread count."""
-    import torch
-
     b = model.initial(batch)
     img = torch.rand(batch, 3, *model.cfg.image_hw)
     res = {}
@@ -119,7 +124,6 @@ def ms_per_image(model, batch: int = 200) -> dict:
 
 def find_loop(odom, episodes, min_len: int = 100, max_len: int = 600, close: float = 0.4):
     """(start, end) of the closed odometry sub-trajectory enclosing the largest area."""
-    import numpy as np
 
     best, best_area = None, -1.0
     for s0, e0 in episodes:
@@ -140,8 +144,6 @@ def find_loop(odom, episodes, min_len: int = 100, max_len: int = 600, close: flo
 
 def states_over(model, frames, actions, episodes, seed: int):
     """Posterior d^h, d^l and embeddings e(o) over whole episodes (batch 1 each, in order)."""
-    import numpy as np
-    import torch
 
     g = torch.Generator().manual_seed(seed)
     dh, dl, emb = [], [], []
@@ -163,8 +165,6 @@ def states_over(model, frames, actions, episodes, seed: int):
 
 
 def pca3(x):
-    import numpy as np
-
     xc = x - x.mean(0)
     _, sv, vt = np.linalg.svd(xc, full_matrices=False)
     explained = (sv[:3] ** 2).sum() / max((sv ** 2).sum(), 1e-12)
@@ -174,10 +174,7 @@ def pca3(x):
 def plot_pca(path: Path, panels: list[tuple[str, object]], loop, title: str) -> dict:
     """3-D PCA panels. Per panel: roughness = mean step along the loop / spread of all points
     (lower: smoother), closure = |end − start| of the loop / spread (lower: closes)."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
     s, e = loop
@@ -209,8 +206,6 @@ def plot_pca(path: Path, panels: list[tuple[str, object]], loop, title: str) -> 
 
 def save_strip(path: Path, real, preds: dict, observe: int, every: int = 20) -> None:
     """Fig. 10: first row real frames, one row per model, columns every ``every`` steps."""
-    import cv2
-    import numpy as np
 
     cols = list(range(observe - 1, real.shape[0], every))
     rows = [np.concatenate([real[t] for t in cols], 1)]
@@ -232,17 +227,8 @@ def save_strip(path: Path, real, preds: dict, observe: int, every: int = 20) -> 
 
 
 def run(args: argparse.Namespace) -> int:
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
-    import torch
-
-    from aifnav.data.dataset import Dataset
-    from aifnav.data.windows import split_episodes
-    from aifnav.models import checkpoint
-    from aifnav.models.worldmodel.registry import core_parameters, count_parameters
 
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -250,7 +236,7 @@ def run(args: argparse.Namespace) -> int:
     ds = Dataset.open(args.data)
     models = {}
     for ck in args.checkpoints:
-        info = checkpoint.read_info(ck)
+        info = checkpoint.read_meta(ck)
         name = info["kind"] if info["kind"] not in models else f"{info['kind']}:{Path(ck).name}"
         models[name] = (checkpoint.load_world_model(ck), info)
     hw = next(iter(models.values()))[0].cfg.image_hw

@@ -21,9 +21,22 @@ import signal
 import time
 from pathlib import Path
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from tqdm import tqdm
 
 from aifnav import protocol, transport
+from aifnav.eval.trial import TrialSpec, render_goal, run_trial
+from aifnav.sim import patterns as pt
+from aifnav.sim.plot import draw_room
+from aifnav.sim.room import Room
+from aifnav.stack import METHODS as STACKS
+from aifnav.stack import Stack
+
+# eval nav drives the running services exactly as a user would: the client is its one service
+# import (the exception the import-graph test names)
+from services.client.service import open_client
 
 log = logging.getLogger("aifnav.eval.nav")
 
@@ -33,9 +46,6 @@ SETTINGS = ("main", "random", "unseen")
 
 def trial_specs(setting: str, trials: int, seed: int = 0, method: str = "ours"):
     """Every TrialSpec of a setting, in a fixed order (the resume key is case_id + trial)."""
-    from aifnav.eval.trial import TrialSpec
-    from aifnav.sim import patterns as pt
-
     specs = []
     if setting == "main":
         cases = pt.CASES
@@ -47,8 +57,6 @@ def trial_specs(setting: str, trials: int, seed: int = 0, method: str = "ours"):
                 specs.append(TrialSpec(str(c.case_id), (s.x, s.y, s.yaw), (g.x, g.y, g.yaw),
                                        c.exploration, goal_pattern=c.goal, trial=k))
     elif setting == "random":
-        from aifnav.sim.room import Room
-
         rng = np.random.default_rng(10_000 + seed)
         room = Room()
         for k in range(trials):
@@ -75,8 +83,6 @@ def trial_specs(setting: str, trials: int, seed: int = 0, method: str = "ours"):
 
 
 def in_goal_fn(spec):
-    from aifnav.sim import patterns as pt
-
     if spec.goal_pattern is not None:
         return lambda pose: pt.in_goal_area(pose, spec.goal_pattern)
     return lambda pose: pt.in_pose_area(pose, spec.goal)
@@ -117,13 +123,7 @@ def table_markdown(method: str, setting: str, s: dict) -> str:
 
 
 def plot_trial(result, out: Path) -> None:
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from aifnav.sim.plot import draw_room
-
     fig, ax = plt.subplots(figsize=(4.2, 5.4))
     draw_room(ax, variant=result.spec.variant)
     p = np.asarray(result.path).reshape(-1, 4)
@@ -162,11 +162,6 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from aifnav.eval.trial import render_goal, run_trial
-    from services.client.service import open_client
-
     out = Path(args.out) / f"{args.method}-{args.setting}"
     (out / "plots").mkdir(parents=True, exist_ok=True)
     jsonl = out / "trials.jsonl"
@@ -181,13 +176,8 @@ def run(args: argparse.Namespace) -> int:
     # SIGTERM unwinds like Ctrl-C, so a launched stack is shut down with us, not orphaned.
     signal.signal(signal.SIGTERM, _interrupt)
     if args.launch and todo:
-        from aifnav.stack import METHODS as STACKS
-        from aifnav.stack import Stack
-
-        spec = STACKS[args.method]
-        spec.robot, spec.M, spec.N, spec.seed = args.robot, args.M, args.N, args.seed
-        if args.models:
-            spec.models = Path(args.models)
+        spec = STACKS[args.method].with_(robot=args.robot, M=args.M, N=args.N, seed=args.seed,
+                                         models=args.models)
         stack = Stack(spec, out / "logs").start()
         args.connect, args.mode, args.no_multicast_scouting = [stack.endpoint], "client", True
     session, client = open_client(args)

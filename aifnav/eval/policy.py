@@ -23,7 +23,15 @@ import math
 from itertools import combinations
 from pathlib import Path
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+import torch
+
+from aifnav.data.dataset import Dataset
+from aifnav.data.windows import split_episodes
+from aifnav.models.checkpoint import load_policy, read_meta
+from aifnav.models.policy.actions import integrate_unicycle
 
 log = logging.getLogger(__name__)
 
@@ -81,8 +89,6 @@ def image_use(policy, ds, frames: np.ndarray, hw, num: int, n_frames: int = 60,
     vs. the pair of another random held-out frame (same past actions). Equal values mean the
     candidates ignore the images. (A loss gap would understate this for ε-prediction, whose loss
     barely depends on the condition at high noise.)"""
-    from aifnav.models.policy.actions import integrate_unicycle
-
     imgs_all = ds.frames(hw)
     rng = np.random.default_rng(seed)
     ts = rng.choice(frames, size=min(n_frames, len(frames)), replace=False)
@@ -175,11 +181,7 @@ def parse_frames(text: str) -> dict[str, int]:
 
 
 def draw(out: Path, ds, scenes: dict[str, int], results: dict, geometry, hw) -> None:
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     kinds = list(results)
     fig, axes = plt.subplots(1 + len(kinds), len(scenes), figsize=(4.2 * len(scenes),
                                                                     3.4 + 4.0 * len(kinds)),
@@ -222,8 +224,6 @@ def draw(out: Path, ds, scenes: dict[str, int], results: dict, geometry, hw) -> 
 
 def evaluate(ds, policies: dict, frames: np.ndarray, scenes: dict[str, int], num: int,
              diversity_frames: int, seed: int, hw, geometry=None) -> tuple[dict, dict]:
-    from aifnav.models.policy.actions import integrate_unicycle
-
     imgs_all = ds.frames(hw)
     has_gt = ds.pose_gt is not None
 
@@ -283,12 +283,6 @@ def table(results: dict, overall: dict, n_frames: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from aifnav.data.dataset import Dataset
-    from aifnav.data.windows import split_episodes
-    from services.policy.checkpoint import load_policy, read_meta
-
     torch.set_num_threads(max(1, args.threads))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

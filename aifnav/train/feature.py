@@ -11,9 +11,21 @@ held-out pairs (and, diagnostics only, against the simulator's pose_gt when the 
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
-import time
 from pathlib import Path
+
+import numpy as np
+import torch
+
+from aifnav import presets
+from aifnav.data.dataset import Dataset
+from aifnav.data.windows import split_episodes
+from aifnav.models import checkpoint
+from aifnav.models.worldmodel.config import FeatureConfig, FeatureTrainConfig
+from aifnav.models.worldmodel.feature import FeatureEncoder, feature_mse, odom_distance, spearman
+from aifnav.models.worldmodel.registry import count_parameters
+from aifnav.train.loop import TrainLoop, columns
 
 log = logging.getLogger(__name__)
 
@@ -22,7 +34,7 @@ CSV_FIELDS = ["step", "loss", "val_spearman", "seconds"]
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="dataset directory")
-    parser.add_argument("--preset", default="cpu", choices=["paper", "cpu", "tiny"])
+    parser.add_argument("--preset", default="cpu", choices=presets.PRESET_NAMES)
     parser.add_argument("--out", required=True, help="checkpoint directory")
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--updates", type=int, default=None, help="override the preset")
@@ -31,8 +43,6 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 def sample_pairs(ds, episodes: list[int], n: int, max_gap: int, rng):
     """(n,) frame indices a, b within one episode, 1 ≤ |a − b| ≤ max_gap."""
-    import numpy as np
-
     spans = ds.episodes[episodes]
     lens = spans[:, 1] - spans[:, 0]
     ep = rng.choice(len(spans), n, p=lens / lens.sum())
@@ -46,11 +56,6 @@ def sample_pairs(ds, episodes: list[int], n: int, max_gap: int, rng):
 
 def evaluate(model, frames, ds, a, b, heading: float, batch: int = 256) -> dict:
     """Spearman of feature MSE vs odometric (and, if present, ground-truth) pose distance."""
-    import numpy as np
-    import torch
-
-    from aifnav.models.worldmodel.feature import feature_mse, odom_distance, spearman
-
     model.eval()
     out = []
     with torch.no_grad():
@@ -69,9 +74,6 @@ def evaluate(model, frames, ds, a, b, heading: float, batch: int = 256) -> dict:
 
 
 def _images(frames, idx):
-    import numpy as np
-    import torch
-
     order = np.argsort(idx)  # memmap reads in ascending order are faster
     imgs = np.empty((len(idx), *frames.shape[1:]), np.uint8)
     imgs[order] = frames[np.asarray(idx)[order]]
@@ -79,35 +81,18 @@ def _images(frames, idx):
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-    import torch
-    from tqdm import tqdm
-
-    from aifnav import presets
-    from aifnav.data.dataset import Dataset
-    from aifnav.data.windows import split_episodes
-    from aifnav.models import checkpoint
-    from aifnav.models.worldmodel.config import (
-        FEATURE_PRESETS,
-        FEATURE_TRAIN_PRESETS,
-        FeatureConfig,
-        FeatureTrainConfig,
-    )
-    from aifnav.models.worldmodel.feature import FeatureEncoder, feature_mse, odom_distance
-    from aifnav.models.worldmodel.registry import count_parameters
-    from aifnav.train.worldmodel import plot_curves, read_csv, write_csv
-
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     resume = args.resume and (out / "config.json").is_file()
     if resume:
-        info = checkpoint.read_info(out)
+        info = checkpoint.read_meta(out)
         cfg = FeatureConfig.model_validate(info["model"])
         tcfg = FeatureTrainConfig.model_validate(info["train"])
         preset = info.get("preset", args.preset)
     else:
-        cfg = presets.apply_preset(FeatureConfig(), FEATURE_PRESETS, args.preset)
-        tcfg = presets.apply_preset(FeatureTrainConfig(), FEATURE_TRAIN_PRESETS, args.preset)
+        cfg = presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, args.preset)
+        tcfg = presets.apply_preset(FeatureTrainConfig(), presets.FEATURE_TRAIN_PRESETS,
+                                    args.preset)
         preset = args.preset
     if args.updates is not None:
         tcfg = tcfg.model_copy(update={"updates": args.updates})
@@ -120,47 +105,40 @@ def run(args: argparse.Namespace) -> int:
     torch.manual_seed(tcfg.seed)
     model = FeatureEncoder(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
-    step, seconds = 0, 0.0
-    if resume:
-        checkpoint.load_weights(out, model)
-        checkpoint.load_optimizer(out, opt)
-        step, seconds = int(info["step"]), float(info.get("train_seconds", 0.0))
-    rows = read_csv(out / "loss.csv", step)
     meta = {"kind": "feature", "preset": preset, "model": cfg.model_dump(mode="json"),
             "train": tcfg.model_dump(mode="json"), "data": str(args.data),
             "parameters": count_parameters(model)}
+    loop = TrainLoop(out, model, opt, meta, total=tcfg.updates, csv_fields=CSV_FIELDS,
+                     panels=columns(["loss", "val_spearman"]), title=f"feature f ({preset})",
+                     desc="train feature")
+    if resume:
+        loop.resume()
 
-    def save() -> dict:
-        res = evaluate(model, frames, ds, va, vb, cfg.heading_m_per_rad)
-        rows[-1]["val_spearman"] = f"{res['spearman_odom']:.4f}"
-        checkpoint.save(out, model, {**meta, "train_seconds": seconds, "eval": res}, step, opt)
-        write_csv(out / "loss.csv", rows, CSV_FIELDS)
-        plot_curves(out / "loss.png", rows, ["loss", "val_spearman"], f"feature f ({preset})")
-        log.info("update %d: held-out %s", step, res)
-        return res
-
-    bar = tqdm(total=tcfg.updates, initial=step, desc="train feature", unit="upd")
-    res: dict = {}
-    while step < tcfg.updates:
-        t0 = time.perf_counter()
+    def one_update(step: int):
+        """The round of update ``step``: pairs drawn by (seed, step), so resuming repeats none."""
         rng = np.random.default_rng([tcfg.seed, step])
         a, b = sample_pairs(ds, train_eps, tcfg.batch_size, tcfg.max_gap, rng)
         target = torch.from_numpy(
             odom_distance(ds.odom[a], ds.odom[b], cfg.heading_m_per_rad).astype(np.float32))
-        f = model(torch.cat([_images(frames, a), _images(frames, b)]))
-        pred = feature_mse(f[:len(a)], f[len(a):])
-        loss = (pred - target).pow(2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        seconds += time.perf_counter() - t0
-        step += 1
-        rows.append({"step": step, "loss": f"{float(loss.detach()):.5g}",
-                     "seconds": f"{seconds:.1f}"})
-        bar.update(1)
-        bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
-        if step % tcfg.ckpt_every == 0 or step >= tcfg.updates:
-            res = save()
-    bar.close()
-    log.info("done: %d updates, %.0f s; held-out Spearman %s", step, seconds, res)
+
+        def update():
+            f = model(torch.cat([_images(frames, a), _images(frames, b)]))
+            pred = feature_mse(f[:len(a)], f[len(a):])
+            loss = (pred - target).pow(2).mean()
+            return loss, {"loss": float(loss.detach())}
+
+        return [update]
+
+    res: dict = {}
+
+    def end_round(last: bool) -> None:
+        nonlocal res
+        if loop.step % tcfg.ckpt_every == 0 or last:
+            res = evaluate(model, frames, ds, va, vb, cfg.heading_m_per_rad)
+            loop.rows[-1]["val_spearman"] = f"{res['spearman_odom']:.4f}"
+            loop.save(eval=res)
+            log.info("update %d: held-out %s", loop.step, res)
+
+    loop.run((one_update(s) for s in itertools.count(loop.step)), end_round)
+    log.info("done: %d updates, %.0f s; held-out Spearman %s", loop.step, loop.seconds, res)
     return 0

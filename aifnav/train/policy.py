@@ -9,7 +9,8 @@ there are zero and o_{t-1} repeats o_t. The last episode is held out for validat
 
 Outputs in ``--out``: the checkpoint (see checkpoint.py), ``loss.csv`` (step, epoch, split, loss)
 and ``loss.png``. ``--resume`` continues from the checkpoint there with its optimizer and EMA;
-``--state-dir`` keeps the resume state (raw weights, optimizer) out of a deployable ``--out``.
+``--state-dir`` keeps the resume state (raw weights, optimizer) out of a deployable ``--out``. The
+loop itself (AdamW, schedule, clipping, EMA, time budget, curves, resume) is ``aifnav.train.loop``.
 
 ``--init-encoder CKPT`` starts the observation encoder from another policy checkpoint (a trained
 GSP) and then trains everything end to end. A CPU-budget measure, not the paper's: the ε-prediction
@@ -22,22 +23,26 @@ gave 0.358 vs 0.412 m.
 from __future__ import annotations
 
 import argparse
-import csv
 import logging
 import math
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from aifnav.data.dataset import Dataset
+from aifnav.data.windows import POLICY_WINDOWS, WindowView, split_episodes
+from aifnav.models import checkpoint
+from aifnav.models.policy.config import model_config, train_config
+from aifnav.models.policy.registry import POLICIES, TRAINABLE
 from aifnav.presets import PRESET_NAMES
+from aifnav.train.loop import EMA, TrainLoop, series
 
 log = logging.getLogger(__name__)
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--kind", choices=["diffusion", "gsp"], required=True)
+    parser.add_argument("--kind", choices=TRAINABLE, required=True)
     parser.add_argument("--data", required=True, help="dataset directory (aifnav format)")
     parser.add_argument("--preset", choices=PRESET_NAMES, default="cpu")
     parser.add_argument("--out", required=True, help="checkpoint directory")
@@ -71,8 +76,6 @@ class PolicySamples:
     """Draws (images (B, 2, H, W, 3) uint8, actions (B, 2 + T_F, 2)) from policy windows."""
 
     def __init__(self, dataset, episodes: list[int], cfg) -> None:
-        from aifnav.data.windows import POLICY_WINDOWS, WindowView
-
         if cfg.future_steps > POLICY_WINDOWS.sample:
             raise ValueError(f"future_steps must be <= {POLICY_WINDOWS.sample}, "
                              f"got {cfg.future_steps}")
@@ -124,8 +127,6 @@ def lr_at(step: int, cfg, total: int, time_frac: float = 0.0) -> float:
 
 def evaluate(model, samples: PolicySamples, batch_size: int, seed: int = 1234) -> float:
     """Mean loss over one fixed draw of every held-out window (fixed noise: comparable)."""
-    import torch
-
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     device = model.normalizer.a_min.device
@@ -141,59 +142,17 @@ def evaluate(model, samples: PolicySamples, batch_size: int, seed: int = 1234) -
     return total / max(count, 1)
 
 
-def plot_losses(csv_path: Path, png_path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = list(csv.DictReader(csv_path.open()))
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    positive = True
-    for split, style in (("train", "-"), ("val", "o-")):
-        pts = [(int(r["step"]), float(r["loss"])) for r in rows if r["split"] == split]
-        if not pts:
-            continue
-        x, y = np.array(pts).T
-        if split == "train" and len(y) > 20:  # smooth the noisy per-step loss (no edge dip)
-            w = max(1, len(y) // 50)
-            y = np.convolve(y, np.ones(w) / w, mode="valid")
-            x = x[w - 1:]
-        ax.plot(x, y, style, label=split, ms=3)
-        positive = positive and bool((y > 0).all())
-    if positive:  # an NLL can be negative; an MSE reads best on a log axis
-        ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_ylabel("loss")
-    ax.set_title(title)
-    ax.legend()
-    fig.tight_layout()
-    tmp = png_path.with_name(f".{png_path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(png_path)
-
-
 def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", resume: bool = False,
           epochs: int | None = None, max_minutes: float | None = None, device: str = "cpu",
           progress: bool = True, state_dir: str | Path | None = None,
           init_encoder: str | Path | None = None) -> dict:
     """Train and checkpoint; returns {"step", "epoch", "train_loss", "val_loss"}."""
-    import torch
-    from tqdm import tqdm
-
-    from aifnav.data.dataset import Dataset
-    from aifnav.data.windows import split_episodes
-    from aifnav.models.policy.config import model_config, train_config
-    from aifnav.models.policy.registry import POLICIES
-    from services.policy import checkpoint
-
     out = Path(out)
     if resume:
         meta = checkpoint.read_meta(out)
         if meta["kind"] != kind:
             raise ValueError(f"--resume: {out} holds a {meta['kind']!r} checkpoint, not {kind!r}")
-        cfg = type(model_config(kind)).model_validate(meta["config"])
+        cfg = type(model_config(kind)).model_validate(meta["model"])
         if state_dir is None:
             state_dir = checkpoint.state_path(out, meta)
         tcfg = type(train_config(kind)).model_validate(meta["train"])
@@ -215,104 +174,79 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
     torch.manual_seed(tcfg.seed)
     model = POLICIES[kind](cfg, noise_draws=tcfg.noise_draws).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
-    step, epoch0 = 0, 0
-    if resume:
-        _, weights = checkpoint.load_state(out, "model")
-        model.load_state_dict(weights)
-        ema = checkpoint.EMA(model, tcfg.ema_power, tcfg.ema_max_decay)
-        _, ema_w = checkpoint.load_state(out, "ema")
-        ema.model.load_state_dict(ema_w)
-        ema.step = int(meta.get("ema_step") or meta["step"])
-        checkpoint.load_optimizer(out, opt, meta["step"])
-        step, epoch0 = int(meta["step"]), int(meta["epoch"])
-        log.info("resumed %s at step %d, epoch %d", out, step, epoch0)
-    else:
+    if not resume:
         model.normalizer.fit(train_s.training_actions())
         if init_encoder:
             _, src = checkpoint.load_state(init_encoder, "ema")
             enc = {k[len("encoder."):]: v for k, v in src.items() if k.startswith("encoder.")}
             model.encoder.load_state_dict(enc)
             log.info("observation encoder initialised from %s", init_encoder)
-        ema = checkpoint.EMA(model, tcfg.ema_power, tcfg.ema_max_decay)
-        out.mkdir(parents=True, exist_ok=True)
+    ema = EMA(model, tcfg.ema_power, tcfg.ema_max_decay)
+    steps_per_epoch = math.ceil(len(train_s) / tcfg.batch_size)
+    total = steps_per_epoch * tcfg.epochs
+    loop = TrainLoop(
+        out, model, opt, {"kind": kind, "model": cfg.model_dump(mode="json"),
+                          "train": tcfg.model_dump(mode="json")},
+        total=total, grad_clip=tcfg.grad_clip, ema=ema, max_minutes=tcfg.max_minutes,
+        schedule=lambda step, time_frac: lr_at(step, tcfg, total, time_frac),
+        state_dir=state_dir, csv_fields=["step", "epoch", "split", "loss"],
+        panels=lambda rows: {"loss": {s: series(rows, "loss", split=s) for s in ("train", "val")}},
+        title=f"{kind} ({preset})", progress=progress, desc=f"train {kind}", unit="step")
+    epoch0 = 0
+    if resume:
+        epoch0 = int(loop.resume()["epoch"])
     log.info("%s (%s preset): %d parameters, normaliser %s", kind, preset,
              sum(p.numel() for p in model.parameters()), model.normalizer.stats())
 
-    csv_path, png_path = out / "loss.csv", out / "loss.png"
-    if not resume or not csv_path.exists():
-        csv_path.write_text("step,epoch,split,loss\n")
-    steps_per_epoch = math.ceil(len(train_s) / tcfg.batch_size)
-    total = steps_per_epoch * tcfg.epochs
     rng = np.random.default_rng(tcfg.seed + epoch0)
-    # Wall-clock already spent by earlier runs of this checkpoint counts against max_minutes.
-    t_start = time.time() - (float(meta.get("elapsed_s", 0.0)) if resume else 0.0)
-    limit_s = 60 * tcfg.max_minutes
+    epoch, losses = epoch0, []
     train_loss, val_loss = float("nan"), float("nan")
-    epoch = epoch0
 
-    def save(ep: int) -> None:
-        checkpoint.save(out, model, tcfg, ema, opt, step=step, epoch=ep, state_dir=state_dir,
-                        extra={"preset": preset, "val_loss": val_loss, "train_loss": train_loss,
-                               "data": str(data), "elapsed_s": time.time() - t_start,
-                               "init_encoder": str(init_encoder) if init_encoder else None})
-        plot_losses(csv_path, png_path, f"{kind} ({preset})")
-
-    bar = tqdm(total=total, initial=step, desc=f"train {kind}", unit="step",
-               disable=not progress, mininterval=1.0 if sys.stderr.isatty() else 60.0)
-    for epoch in range(epoch0, tcfg.epochs):
+    def one_epoch(ep: int):
+        """The updates of epoch ``ep``: every training window once, in a fresh order."""
+        nonlocal epoch
+        epoch = ep
         model.train()
+        losses.clear()
         order = rng.permutation(len(train_s))
-        losses = []
-        with csv_path.open("a") as fh:
-            for b in range(steps_per_epoch):
-                imgs, acts = train_s.batch(order[b * tcfg.batch_size:(b + 1) * tcfg.batch_size],
-                                           rng)
-                for g in opt.param_groups:
-                    g["lr"] = lr_at(step, tcfg, total,
-                                    (time.time() - t_start) / limit_s if limit_s else 0.0)
+        for b in range(steps_per_epoch):
+            imgs, acts = train_s.batch(order[b * tcfg.batch_size:(b + 1) * tcfg.batch_size], rng)
+
+            def update(imgs=imgs, acts=acts):  # bound now: called before the next batch
                 loss = model.loss(torch.from_numpy(imgs).to(device),
                                   torch.from_numpy(acts).to(device))
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
-                opt.step()
-                ema.update(model)
-                step += 1
                 losses.append(float(loss.detach()))
-                fh.write(f"{step},{epoch + 1},train,{losses[-1]:.6f}\n")
-                bar.update(1)
-                bar.set_postfix(epoch=epoch + 1, loss=f"{losses[-1]:.4f}", refresh=False)
+                return loss, {"loss": losses[-1], "epoch": ep + 1, "split": "train"}
+
+            yield update
+
+    def end_round(last: bool) -> None:
+        nonlocal train_loss, val_loss
+        ep = epoch + 1
         train_loss = float(np.mean(losses))
-        timed_out = limit_s > 0 and time.time() - t_start > limit_s
-        last = epoch + 1 == tcfg.epochs or timed_out
-        if (epoch + 1) % tcfg.val_every == 0 or last:
+        if ep % tcfg.val_every == 0 or last:
             val_loss = evaluate(ema.model, val_s, tcfg.batch_size)
-            with csv_path.open("a") as fh:
-                fh.write(f"{step},{epoch + 1},val,{val_loss:.6f}\n")
+            loop.rows.append({"step": loop.step, "epoch": ep, "split": "val",
+                              "loss": f"{val_loss:.6f}"})
         log.info("%s epoch %d/%d step %d: train %.4f val(EMA) %.4f  lr %.2e  %.0f s", kind,
-                 epoch + 1, tcfg.epochs, step, train_loss, val_loss, opt.param_groups[0]["lr"],
-                 time.time() - t_start)
-        if (epoch + 1) % tcfg.ckpt_every == 0 or last:
-            save(epoch + 1)
-        if timed_out:
-            log.info("stopping after %.1f min (max_minutes)", (time.time() - t_start) / 60)
-            break
-    else:
-        if epoch0 >= tcfg.epochs:
-            log.info("nothing to do: checkpoint already at epoch %d of %d", epoch0, tcfg.epochs)
-    bar.close()
-    return {"step": step, "epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss}
+                 ep, tcfg.epochs, loop.step, train_loss, val_loss, opt.param_groups[0]["lr"],
+                 loop.seconds)
+        if ep % tcfg.ckpt_every == 0 or last:
+            loop.save(epoch=ep, preset=preset, val_loss=val_loss, train_loss=train_loss,
+                      data=str(data), normalizer=model.normalizer.stats(),
+                      init_encoder=str(init_encoder) if init_encoder else None)
+        if loop.out_of_time():
+            log.info("stopping after %.1f min (max_minutes)", loop.seconds / 60)
+
+    loop.run((one_epoch(ep) for ep in range(epoch0, tcfg.epochs)), end_round)
+    return {"step": loop.step, "epoch": epoch + 1, "train_loss": train_loss,
+            "val_loss": val_loss}
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
     torch.set_num_threads(max(1, args.threads))
-    from tqdm.contrib.logging import logging_redirect_tqdm
-
-    with logging_redirect_tqdm():  # log lines above the progress bar, not glued to it
-        result = train(args.kind, args.data, args.out, args.preset, args.resume, args.epochs,
-                       args.max_minutes, args.device, state_dir=args.state_dir,
-                       init_encoder=args.init_encoder)
+    result = train(args.kind, args.data, args.out, args.preset, args.resume, args.epochs,
+                   args.max_minutes, args.device, state_dir=args.state_dir,
+                   init_encoder=args.init_encoder)
     log.info("done: %s", result)
     return 0

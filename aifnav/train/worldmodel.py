@@ -3,10 +3,12 @@
 Data: 60×80 frames, windows of WORLD_MODEL_WINDOWS (600 steps every 100, a random 500-step
 sub-window of each), the last episode held out. A batch of sub-windows is cut into TBPTT chunks of
 50 steps; the belief is carried across chunks and detached at each boundary, one optimizer update
-per chunk. Checkpoints (atomic, see ``checkpoint.py``) are written only at sub-window boundaries,
+per chunk. Checkpoints (``aifnav.models.checkpoint``) are written only at sub-window boundaries,
 so ``--resume`` restarts exactly there: the sampling RNG of iteration k is seeded by (seed, k),
 which needs no saved RNG state. Writes ``loss.csv`` (one row per update, held-out loss at each
 checkpoint) and ``loss.png`` beside the checkpoint.
+
+The loop itself (optimizer, clipping, curves, resume, progress) is ``aifnav.train.loop``.
 
 Measured cost (this machine, one thread; ``train_seconds`` in config.json): cpu preset ≈ 0.85 s
 an update (8 × 50 images) with a core to itself, so 1,100 updates ≈ 16 min; the shipped models
@@ -18,10 +20,24 @@ width ≈ 1.7 s an update at batch 8 here, and the ``paper`` preset (batch 16, 5
 from __future__ import annotations
 
 import argparse
-import csv
+import itertools
 import logging
-import time
 from pathlib import Path
+
+import numpy as np
+import torch
+
+from aifnav import presets
+from aifnav.data.dataset import Dataset
+from aifnav.data.windows import WORLD_MODEL_WINDOWS, Windowing, WindowView, split_episodes
+from aifnav.models import checkpoint
+from aifnav.models.worldmodel.config import (
+    WorldModelConfig,
+    WorldModelTrainConfig,
+    world_model_config,
+)
+from aifnav.models.worldmodel.registry import WORLD_MODELS, build_world_model, count_parameters
+from aifnav.train.loop import TrainLoop, columns
 
 log = logging.getLogger(__name__)
 
@@ -29,10 +45,9 @@ CSV_FIELDS = ["step", "loss", "recon_mse", "kl_l", "kl_h", "dl_pred", "val_loss"
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", default="mtrssm",
-                        choices=["mtrssm", "rssm", "rssm2", "rssm3", "rssm-large"])
+    parser.add_argument("--model", default="mtrssm", choices=list(WORLD_MODELS))
     parser.add_argument("--data", required=True, help="dataset directory")
-    parser.add_argument("--preset", default="cpu", choices=["paper", "cpu", "tiny"])
+    parser.add_argument("--preset", default="cpu", choices=presets.PRESET_NAMES)
     parser.add_argument("--out", required=True, help="checkpoint directory")
     parser.add_argument("--resume", action="store_true", help="continue from --out")
     parser.add_argument("--updates", type=int, default=None, help="override the preset")
@@ -40,55 +55,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu")
 
 
-# ------------------------------------------------------------------ shared with train_feature
-
-
-def write_csv(path: Path, rows: list[dict], fields: list[str]) -> None:
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=fields)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in fields})
-    tmp.replace(path)
-
-
-def read_csv(path: Path, upto_step: int) -> list[dict]:
-    if not path.is_file():
-        return []
-    with open(path) as fh:
-        return [r for r in csv.DictReader(fh) if int(r["step"]) <= upto_step]
-
-
-def plot_curves(path: Path, rows: list[dict], keys: list[str], title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(keys), figsize=(3.2 * len(keys), 2.8))
-    for ax, key in zip(axes, keys, strict=True):
-        pts = [(int(r["step"]), float(r[key])) for r in rows if r.get(key) not in ("", None)]
-        if pts:
-            ax.plot(*zip(*pts, strict=True), lw=0.8, marker="." if key.startswith("val") else None)
-        ax.set_title(key, fontsize=9)
-        ax.set_xlabel("update", fontsize=8)
-        if key in ("loss", "recon_mse", "val_loss"):
-            ax.set_yscale("log")
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(path)
-
-
 # ------------------------------------------------------------------ world model
 
 
-def windowing_for(seq_len: int):
-    from aifnav.data.windows import WORLD_MODEL_WINDOWS, Windowing
-
+def windowing_for(seq_len: int) -> Windowing:
     if seq_len == WORLD_MODEL_WINDOWS.sample:
         return WORLD_MODEL_WINDOWS
     # non-paper sequence lengths (tiny) keep the paper's proportions 600/100/500
@@ -97,9 +67,6 @@ def windowing_for(seq_len: int):
 
 def load_batch(frames, actions, spans: list[tuple[int, int]]):
     """Images (B, T, 3, H, W) in [0, 1] and previous actions (B, T, 2), a_{-1} = 0 at the start."""
-    import numpy as np
-    import torch
-
     imgs = np.stack([frames[s:e] for s, e in spans])
     acts = np.stack([np.concatenate([np.zeros((1, 2), np.float32), actions[s:e - 1]])
                      for s, e in spans])
@@ -108,32 +75,17 @@ def load_batch(frames, actions, spans: list[tuple[int, int]]):
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-    import torch
-    from tqdm import tqdm
-
-    from aifnav import presets
-    from aifnav.data.dataset import Dataset
-    from aifnav.data.windows import WindowView, split_episodes
-    from aifnav.models import checkpoint
-    from aifnav.models.worldmodel.config import (
-        WORLD_MODEL_TRAIN_PRESETS,
-        WorldModelConfig,
-        WorldModelTrainConfig,
-        world_model_config,
-    )
-    from aifnav.models.worldmodel.registry import build_world_model, count_parameters
-
     torch.set_num_threads(args.threads)
     out = Path(args.out)
-    if args.resume and (out / "config.json").is_file():
-        info = checkpoint.read_info(out)
+    resume = args.resume and (out / "config.json").is_file()
+    if resume:
+        info = checkpoint.read_meta(out)
         cfg = WorldModelConfig.model_validate(info["model"])
         tcfg = WorldModelTrainConfig.model_validate(info["train"])
     else:
         info = {}
         cfg = world_model_config(args.model, args.preset)
-        tcfg = presets.apply_preset(WorldModelTrainConfig(), WORLD_MODEL_TRAIN_PRESETS,
+        tcfg = presets.apply_preset(WorldModelTrainConfig(), presets.WORLD_MODEL_TRAIN_PRESETS,
                                     args.preset)
     if args.updates is not None:
         tcfg = tcfg.model_copy(update={"updates": args.updates})
@@ -151,33 +103,22 @@ def run(args: argparse.Namespace) -> int:
     torch.manual_seed(tcfg.seed)
     model = build_world_model(cfg).to(args.device)
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, eps=1e-6)
-    step, seconds = 0, 0.0
-    if args.resume and (out / "config.json").is_file():
-        checkpoint.load_weights(out, model)
-        checkpoint.load_optimizer(out, opt)
-        step, seconds = int(info["step"]), float(info.get("train_seconds", 0.0))
-        log.info("resumed %s at update %d", out, step)
-    rows = read_csv(out / "loss.csv", step)
     chunks = tcfg.seq_len // tcfg.tbptt
     meta = {"kind": cfg.kind, "preset": args.preset if not info else info.get("preset"),
             "model": cfg.model_dump(mode="json"), "train": tcfg.model_dump(mode="json"),
             "data": str(args.data), "parameters": count_parameters(model)}
+    loop = TrainLoop(out, model, opt, meta, total=tcfg.updates, grad_clip=tcfg.grad_clip,
+                     csv_fields=CSV_FIELDS, title=f"{cfg.kind} ({meta['preset']})",
+                     panels=columns(["loss", "recon_mse", "kl_l", "kl_h", "val_loss"]),
+                     desc=f"train {cfg.kind}", postfix=("loss", "recon_mse", "kl_l", "kl_h"))
+    if resume:
+        loop.resume()
     log.info("%s: %d parameters, %d training windows, %d updates (%d a sub-window)",
              cfg.kind, meta["parameters"], len(windows), tcfg.updates, chunks)
 
-    def save(val: float) -> None:
-        rows[-1]["val_loss"] = f"{val:.4f}"
-        checkpoint.save(out, model, {**meta, "train_seconds": seconds, "val_loss": val}, step,
-                        opt)
-        write_csv(out / "loss.csv", rows, CSV_FIELDS)
-        plot_curves(out / "loss.png", rows, ["loss", "recon_mse", "kl_l", "kl_h", "val_loss"],
-                    f"{cfg.kind} ({meta['preset']})")
-
-    bar = tqdm(total=tcfg.updates, initial=step, desc=f"train {cfg.kind}", unit="upd")
-    last_ckpt = step
-    model.train()
-    while step < tcfg.updates:
-        iteration = step // chunks
+    def sub_window(iteration: int):
+        """The TBPTT updates of sub-window batch ``iteration``: a loss closure a chunk, the
+        belief carried between them (detached at each boundary)."""
         rng = np.random.default_rng([tcfg.seed, iteration])
         idx = rng.choice(len(windows), tcfg.batch_size, replace=len(windows) < tcfg.batch_size)
         images, acts = load_batch(frames, actions, [windows.sample(int(i), rng) for i in idx])
@@ -186,28 +127,29 @@ def run(args: argparse.Namespace) -> int:
         # latent sampling noise seeded per sub-window too, so a resumed run is the same run
         gen = torch.Generator(device=args.device).manual_seed(tcfg.seed * 1_000_003 + iteration)
         for c in range(chunks):
-            if step >= tcfg.updates:
-                break
-            t0 = time.perf_counter()
             sl = slice(c * tcfg.tbptt, (c + 1) * tcfg.tbptt)
-            loss, metrics, belief = model.loss(images[:, sl], acts[:, sl], belief, gen)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
-            opt.step()
+
+            def update(sl: slice = sl):  # bound now: called before the next chunk
+                nonlocal belief
+                loss, metrics, belief = model.loss(images[:, sl], acts[:, sl], belief, gen)
+                return loss, metrics
+
+            yield update
             belief = belief.detach()  # TBPTT boundary
-            seconds += time.perf_counter() - t0
-            step += 1
-            rows.append({"step": step, **{k: f"{v:.5g}" for k, v in metrics.items()},
-                         "seconds": f"{seconds:.1f}"})
-            bar.update(1)
-            bar.set_postfix(loss=f"{metrics['loss']:.1f}", mse=f"{metrics['recon_mse']:.4f}",
-                            kl=f"{metrics['kl_l']:.2f}/{metrics['kl_h']:.2f}")
-        if step - last_ckpt >= tcfg.ckpt_every or step >= tcfg.updates:
-            save(_val_loss(model, frames, actions, val_span, tcfg, args.device))
-            last_ckpt = step
-    bar.close()
-    log.info("done: %d updates, %.0f s of training", step, seconds)
+
+    last_ckpt = loop.step
+
+    def end_round(last: bool) -> None:
+        nonlocal last_ckpt
+        if loop.step - last_ckpt >= tcfg.ckpt_every or last:
+            val = _val_loss(model, frames, actions, val_span, tcfg, args.device)
+            loop.rows[-1]["val_loss"] = f"{val:.4f}"
+            loop.save(val_loss=val)
+            last_ckpt = loop.step
+
+    model.train()
+    loop.run((sub_window(i) for i in itertools.count(loop.step // chunks)), end_round)
+    log.info("done: %d updates, %.0f s of training", loop.step, loop.seconds)
     return 0
 
 
@@ -220,8 +162,6 @@ def _val_spans(ds, episode: int, tcfg) -> list[tuple[int, int]]:
 
 
 def _val_loss(model, frames, actions, spans, tcfg, device) -> float:
-    import torch
-
     model.eval()
     images, acts = load_batch(frames, actions, spans)
     total, n = 0.0, 0

@@ -6,6 +6,7 @@ import argparse
 import time
 
 from aifnav import protocol, transport
+from services.client.service import open_client
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -15,8 +16,6 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.client.service import open_client
-
     session, client = open_client(args)
     try:
         time.sleep(0.5)

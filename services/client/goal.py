@@ -5,7 +5,11 @@ from __future__ import annotations
 import argparse
 import time
 
-from aifnav import protocol, transport
+import cv2
+
+from aifnav import presets, protocol, transport
+from aifnav.data.dataset import resize
+from services.client.service import open_client
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -23,11 +27,6 @@ def goal_image(args: argparse.Namespace):
         from aifnav.sim.render import render_pattern
 
         return render_pattern(args.pattern, variant=args.variant), f"pattern {args.pattern}"
-    import cv2
-
-    from aifnav import presets
-    from aifnav.data.dataset import resize
-
     bgr = cv2.imread(args.image, cv2.IMREAD_COLOR)
     if bgr is None:
         raise SystemExit(f"IMAGE: cannot read an image from {args.image!r}")
@@ -35,8 +34,6 @@ def goal_image(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.client.service import open_client
-
     rgb, name = goal_image(args)
     session, client = open_client(args)
     try:

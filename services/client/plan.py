@@ -9,6 +9,7 @@ import time
 import numpy as np
 
 from aifnav import protocol, transport
+from services.client.service import open_client
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -55,8 +56,6 @@ def report_text(r: protocol.PlanReport) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.client.service import open_client
-
     session, client = open_client(args)
     try:
         time.sleep(0.3)

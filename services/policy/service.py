@@ -18,15 +18,20 @@ import queue
 import time
 
 import numpy as np
+import torch
 
 from aifnav import protocol, transport
+from aifnav.models import checkpoint, efe
+from aifnav.models.policy.cem import CEMPolicy
+from aifnav.models.policy.config import CEMConfig, model_config
+from aifnav.models.policy.registry import POLICIES
 from aifnav.presets import PRESET_NAMES
 
 log = logging.getLogger(__name__)
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--kind", choices=["diffusion", "gsp", "cem"], required=True)
+    parser.add_argument("--kind", choices=list(POLICIES), required=True)
     parser.add_argument("--checkpoint", default=None,
                         help="checkpoint directory (diffusion, gsp); for cem an optional "
                              "directory whose config.json holds a CEM config")
@@ -87,8 +92,6 @@ def serve(session, robot: str, policy, stop: transport.StopFlag) -> None:
 
 def efe_scorer(session, robot: str, M: int, N: int, timeout: float, mode: str = "full"):
     """CEM's scorer: candidates (C, T_F, 2), n → G (C,) from the world model's EFE terms."""
-    from aifnav.models import efe
-
     def score(candidates: np.ndarray, n: int) -> np.ndarray:
         req = protocol.EfeRequest(candidates=np.asarray(candidates, np.float32), M=M, N=N)
         reply = transport.request(session, protocol.key_efe(robot), req, protocol.EfeReply,
@@ -104,19 +107,13 @@ def efe_scorer(session, robot: str, M: int, N: int, timeout: float, mode: str = 
 def build_policy(args: argparse.Namespace, session):
     """The policy the flags ask for, loaded now (never at import)."""
     if args.kind == "cem":
-        from aifnav.models.policy.cem import CEMPolicy
-        from aifnav.models.policy.config import CEMConfig, model_config
-        from services.policy.checkpoint import read_meta
-
-        cfg = (CEMConfig.model_validate(read_meta(args.checkpoint)["config"]) if args.checkpoint
-               else model_config("cem", args.preset))
+        cfg = (CEMConfig.model_validate(checkpoint.read_meta(args.checkpoint)["model"])
+               if args.checkpoint else model_config("cem", args.preset))
         return CEMPolicy(cfg, efe_scorer(session, args.robot, cfg.M, cfg.N, cfg.efe_timeout,
                                          cfg.mode))
     if not args.checkpoint:
         raise SystemExit(f"--checkpoint is required for --kind {args.kind}")
-    from services.policy.checkpoint import load_policy
-
-    policy = load_policy(args.checkpoint, args.device)
+    policy = checkpoint.load_policy(args.checkpoint, args.device)
     if policy.kind != args.kind:
         raise SystemExit(f"--checkpoint {args.checkpoint} holds a {policy.kind!r} policy, "
                          f"not {args.kind!r}")
@@ -125,8 +122,6 @@ def build_policy(args: argparse.Namespace, session):
 
 def run(args: argparse.Namespace) -> int:
     if args.threads:
-        import torch
-
         torch.set_num_threads(args.threads)
     stop = transport.StopFlag().install()
     with transport.open_session(transport.config_from_args(args)) as session:

@@ -313,16 +313,9 @@ class Selector:
         return self.report
 
 
-# EFE sampling per preset. ``cpu``: M = N = 5 → 2 × 2, since one decision costs
-# 8 × M × N × 64 decode + encode + f passes (≈ 0.6 ms each here at the cpu world-model width):
-# 12,800 passes (≈ 8 s) would not fit the 6.4 s a plan lasts, 2,048 (≈ 1.3 s) do, and both levels
-# are still sampled.
-SAMPLING = {"paper": (5, 5), "cpu": (2, 2), "tiny": (1, 2)}
-
-
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
-    parser.add_argument("--preset", default="cpu", choices=list(SAMPLING),
+    parser.add_argument("--preset", default="cpu", choices=list(presets.EFE_SAMPLING),
                         help="EFE sampling M x N: paper 5x5, cpu 2x2")
     parser.add_argument("--M", type=int, default=None, help="higher-level samples per step")
     parser.add_argument("--N", type=int, default=None, help="lower-level samples per M")
@@ -338,7 +331,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    m, n = SAMPLING[args.preset]
+    m, n = presets.EFE_SAMPLING[args.preset]
     cfg = SelectorConfig(robot=args.robot, mode=args.efe_mode, M=args.M or m, N=args.N or n,
                          num_candidates=args.candidates, overlap=args.overlap, seed=args.seed,
                          efe_timeout=args.efe_timeout, propose_timeout=args.propose_timeout)

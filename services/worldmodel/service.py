@@ -23,6 +23,8 @@ import zenoh
 
 from aifnav import protocol, transport
 from aifnav.episodes import EpisodeGate
+from aifnav.models.worldmodel.engine import Engine
+from aifnav.models.worldmodel.registry import WORLD_MODELS
 
 log = logging.getLogger("aifnav.worldmodel")
 
@@ -181,8 +183,7 @@ class WorldModelService:
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", default="mtrssm",
-                        choices=["mtrssm", "rssm", "rssm2", "rssm3", "rssm-large"])
+    parser.add_argument("--model", default="mtrssm", choices=list(WORLD_MODELS))
     parser.add_argument("--checkpoint", required=True, help="world model checkpoint directory")
     parser.add_argument("--feature", required=True, help="feature encoder f checkpoint directory")
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
@@ -193,8 +194,6 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aifnav.models.worldmodel.engine import Engine
-
     engine = Engine.load(args.checkpoint, args.feature, args.device, args.threads)
     if engine.kind != args.model:
         raise SystemExit(f"--model {args.model} but {args.checkpoint} holds a {engine.kind}")

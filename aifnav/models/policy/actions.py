@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from aifnav import presets
+from aifnav.data.dataset import resize
 
 LOW = np.array([presets.MIN_LINEAR, -presets.MAX_ANGULAR], np.float32)  # (2,)
 HIGH = np.array([presets.MAX_LINEAR, presets.MAX_ANGULAR], np.float32)  # (2,)
@@ -68,8 +69,6 @@ def integrate_unicycle(actions: np.ndarray, dt: float = presets.DT,
 
 def prepare_images(images, hw: tuple[int, int]) -> np.ndarray:
     """A pair of (H, W, 3) uint8 images → (2, h, w, 3) uint8 at the policy's input size."""
-    from aifnav.data.dataset import resize
-
     out = []
     for i, img in enumerate(images):
         img = np.asarray(img)

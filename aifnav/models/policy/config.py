@@ -24,7 +24,7 @@ CEM
 - ``M``, ``N`` 5 → 2: each of its 10 iterations asks the world model for 50 × M × N rollouts of 64
   steps; at 5 × 5 that is 80,000 decodes a decision (~4 min on this CPU).
 
-Trainer (``TRAIN_PRESETS``)
+Trainer (``aifnav.presets.POLICY_TRAIN_PRESETS``)
 - batch 256 → 64, epochs 3000 → 200 (diffusion) / 300 (GSP) with ``max_minutes`` 15 (the cosine
   schedule then anneals by wall-clock, see ``train.lr_at``), learning rate 1e-4 → 1e-3 with a
   shorter warm-up: the paper-size schedule needs hours of GPU; a higher rate on a small model
@@ -177,37 +177,6 @@ class TrainConfig(_Strict):
     held_out: int = 1  # last episodes kept for validation and eval
 
 
-MODEL_PRESETS: dict[str, dict[str, dict]] = {
-    "diffusion": {
-        "cpu": {"down_dims": (32, 64, 128), "step_embed_dim": 64},
-        "tiny": {"enc_channels": (4, 4, 8), "keypoints": 4, "down_dims": (8, 16),
-                 "step_embed_dim": 8, "n_groups": 4},
-    },
-    "gsp": {
-        "cpu": {"hidden": (256, 256)},
-        "tiny": {"enc_channels": (4, 4, 8), "keypoints": 4, "hidden": (16,)},
-    },
-    "cem": {
-        "cpu": {"M": 2, "N": 2},
-        "tiny": {"samples": 20, "iterations": 5, "M": 1, "N": 1},
-    },
-}
-
-TRAIN_PRESETS: dict[str, dict[str, dict]] = {
-    "diffusion": {
-        "cpu": {"batch_size": 64, "epochs": 200, "lr": 1e-3, "warmup_steps": 100,
-                "noise_draws": 4, "max_minutes": 15.0},
-        "tiny": {"batch_size": 4, "epochs": 2, "lr": 1e-3, "warmup_steps": 0,
-                 "ckpt_every": 1},
-    },
-    "gsp": {
-        "cpu": {"batch_size": 64, "epochs": 300, "lr": 1e-3, "warmup_steps": 100,
-                "max_minutes": 15.0},
-        "tiny": {"batch_size": 4, "epochs": 2, "lr": 1e-3, "warmup_steps": 0,
-                 "ckpt_every": 1},
-    },
-}
-
 CONFIGS: dict[str, type[BaseModel]] = {"diffusion": DiffusionConfig, "gsp": GSPConfig,
                                         "cem": CEMConfig}
 
@@ -216,10 +185,11 @@ def model_config(kind: str, preset: str = "paper") -> BaseModel:
     """The model config of ``kind`` at ``preset``."""
     if kind not in CONFIGS:
         raise ValueError(f"kind must be one of {sorted(CONFIGS)}, got {kind!r}")
-    return presets.apply_preset(CONFIGS[kind](), MODEL_PRESETS.get(kind, {}), preset)
+    return presets.apply_preset(CONFIGS[kind](), presets.POLICY_PRESETS.get(kind, {}), preset)
 
 
 def train_config(kind: str, preset: str = "paper") -> TrainConfig:
-    if kind not in TRAIN_PRESETS:
-        raise ValueError(f"kind must be one of {sorted(TRAIN_PRESETS)} to train, got {kind!r}")
-    return presets.apply_preset(TrainConfig(), TRAIN_PRESETS[kind], preset)
+    if kind not in presets.POLICY_TRAIN_PRESETS:
+        raise ValueError(f"kind must be one of {sorted(presets.POLICY_TRAIN_PRESETS)} to train, "
+                         f"got {kind!r}")
+    return presets.apply_preset(TrainConfig(), presets.POLICY_TRAIN_PRESETS[kind], preset)

@@ -90,12 +90,6 @@ def sample_st(probs: torch.Tensor, noise: torch.Tensor | None = None,
     return (hot + (probs - probs.detach())).flatten(-2)  # exactly one-hot forward
 
 
-def mode_st(probs: torch.Tensor) -> torch.Tensor:
-    """The most likely class per variable as a flattened one-hot (deterministic decoding)."""
-    hot = F.one_hot(probs.argmax(-1), probs.shape[-1]).to(probs.dtype)
-    return (hot + (probs - probs.detach())).flatten(-2)  # exactly one-hot forward
-
-
 def kl_categorical(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     """KL[q ‖ p] of (…, G, K) factorised categoricals, summed over the G variables. (…,)"""
     return (q * (q.clamp_min(1e-12).log() - p.clamp_min(1e-12).log())).sum((-2, -1))

@@ -97,26 +97,15 @@ class WorldModelConfig(_Strict):
         return self
 
 
-WORLD_MODEL_PRESETS: dict[str, dict] = {
-    "cpu": {"enc_channels": (8, 16, 32), "dec_channels": 8, "dec_res_blocks": 4},
-    "tiny": {"enc_channels": (4, 4, 8), "embed_dim": 16, "dec_channels": 4, "dec_res_blocks": 1,
-             "dec_seed_channels": 8, "d_h": 8, "d_l": 16, "s_h": (2, 3), "s_l": (3, 4),
-             "hidden": 16, "tau_h": 8.0, "tau_l": 2.0},
-}
-
-# the tiny RSSMs stay tiny too
-TINY_RSSM_LAYERS: dict[str, tuple[int, ...]] = {
-    "rssm": (16,), "rssm2": (8, 8), "rssm3": (8, 8, 8), "rssm-large": (32,)}
-
-
 def world_model_config(kind: str, preset: str = "paper", **overrides) -> WorldModelConfig:
     """The config of model ``kind`` at ``preset``, with field ``overrides`` last."""
     if kind not in RSSM_LAYERS and kind != "mtrssm":
         raise ValueError(f"kind must be one of {['mtrssm', *RSSM_LAYERS]}, got {kind!r}")
     base = WorldModelConfig(kind=kind)
-    cfg = presets.apply_preset(base, WORLD_MODEL_PRESETS, preset)
-    if preset == "tiny" and kind != "mtrssm":
-        cfg = cfg.model_copy(update={"rssm_layers": TINY_RSSM_LAYERS[kind]})
+    cfg = presets.apply_preset(base, presets.WORLD_MODEL_PRESETS, preset)
+    layers = presets.RSSM_LAYER_PRESETS.get(preset, {}).get(kind)
+    if layers is not None:
+        cfg = cfg.model_copy(update={"rssm_layers": layers})
     if overrides:
         cfg = WorldModelConfig.model_validate({**cfg.model_dump(), **overrides})
     return cfg
@@ -154,13 +143,6 @@ class WorldModelTrainConfig(_Strict):
         return self
 
 
-WORLD_MODEL_TRAIN_PRESETS: dict[str, dict] = {
-    "cpu": {"batch_size": 8, "updates": 1100, "lr": 1e-3, "ckpt_every": 100},
-    "tiny": {"batch_size": 2, "seq_len": 20, "tbptt": 10, "updates": 4, "lr": 1e-3,
-             "ckpt_every": 2},
-}
-
-
 class FeatureConfig(_Strict):
     """Feature encoder f (Section IV-F): CNN (16, 32, 64) k3 s2 p1 + 3-layer MLP, 1,024 hidden.
 
@@ -181,12 +163,6 @@ class FeatureConfig(_Strict):
     heading_m_per_rad: float = Field(default=0.5, ge=0.0)
 
 
-FEATURE_PRESETS: dict[str, dict] = {
-    "cpu": {"hidden": 256, "pool_hw": (4, 5)},
-    "tiny": {"channels": (4, 4, 8), "hidden": 16, "out_dim": 8, "pool_hw": (2, 2)},
-}
-
-
 class FeatureTrainConfig(_Strict):
     """Pairs (a, b) are drawn within one episode, |t_a - t_b| ≤ ``max_gap`` steps: odometry is
     only consistent inside an episode, and a bounded gap bounds its drift while 400 steps (80 s,
@@ -204,10 +180,3 @@ class FeatureTrainConfig(_Strict):
     eval_pairs: int = Field(default=4000, ge=10)
     ckpt_every: int = Field(default=500, ge=1)
     seed: int = 0
-
-
-FEATURE_TRAIN_PRESETS: dict[str, dict] = {
-    "cpu": {"batch_size": 64, "updates": 6000, "lr": 1e-3},
-    "tiny": {"batch_size": 8, "updates": 4, "lr": 1e-3, "max_gap": 20, "eval_pairs": 50,
-             "ckpt_every": 2},
-}

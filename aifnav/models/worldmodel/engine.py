@@ -11,10 +11,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from aifnav import presets
 from aifnav.data.dataset import resize
 from aifnav.models.checkpoint import load_feature, load_world_model
 from aifnav.models.worldmodel.belief import Belief
 from aifnav.models.worldmodel.imagine import efe_terms
+
+
+def image_tensor(rgb: np.ndarray, hw: tuple[int, int] = presets.WORLD_MODEL_HW,
+                 device: torch.device | str = "cpu") -> torch.Tensor:
+    """A camera/goal frame (H, W, 3) uint8 RGB → the models' input (1, 3, h, w) in [0, 1],
+    shrunk by area averaging exactly as the dataset's frames were."""
+    small = resize(rgb, hw)
+    return (torch.from_numpy(np.ascontiguousarray(small)).to(device)
+            .permute(2, 0, 1).unsqueeze(0).float().div_(255.0))
 
 
 def pick_device(device: str) -> torch.device:
@@ -45,10 +55,7 @@ class Engine:
         return cls(load_world_model(checkpoint, str(dev)), load_feature(feature, str(dev)), dev)
 
     def _image(self, rgb: np.ndarray) -> torch.Tensor:
-        """(H, W, 3) uint8 → (1, 3, h, w) in [0, 1] at the model's input size."""
-        small = resize(rgb, self.hw)
-        return (torch.from_numpy(np.ascontiguousarray(small)).to(self.device)
-                .permute(2, 0, 1).unsqueeze(0).float().div_(255.0))
+        return image_tensor(rgb, self.hw, self.device)
 
     def initial(self) -> Belief:
         return self.model.initial(1)

@@ -37,15 +37,6 @@ from aifnav.models.worldmodel.belief import Belief, kl_categorical, sample_st
 from aifnav.models.worldmodel.feature import feature_mse
 
 
-def image_tensor(rgb, hw: tuple[int, int] = (60, 80)) -> torch.Tensor:
-    """A camera/goal frame (H, W, 3) uint8 RGB → the models' input (1, 3, h, w) in [0, 1],
-    shrunk by area averaging exactly as the dataset's 60×80 frames were."""
-    from aifnav.data.dataset import resize
-
-    small = resize(rgb, hw)
-    return torch.from_numpy(small.copy()).permute(2, 0, 1)[None].float().div_(255.0)
-
-
 class EFENoise(NamedTuple):
     """Uniform noise of one EFE call; see the module docstring for the indexing."""
 
