@@ -1,8 +1,9 @@
 """The ``aifnav`` command. Thin: finds the subcommand, lets its module add flags, calls ``run``.
 
-Each command module exposes ``add_args(parser)`` and ``run(args) -> int`` and keeps heavy imports
-(torch, mujoco) inside ``run``, so ``aifnav --help`` and ``aifnav plan`` start instantly. Only the
-chosen command's module is imported.
+Each command module exposes ``add_args(parser)`` and ``run(args) -> int``. Only the chosen
+command's module is imported (by name, below: the one place that names the services' modules,
+as the entry point above every layer), so ``aifnav --help`` and ``aifnav plan`` start instantly
+whatever torch or MuJoCo the other commands import at their top.
 """
 
 from __future__ import annotations

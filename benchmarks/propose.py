@@ -10,6 +10,7 @@ and resize on the service side, propose, reply, decode.
 from __future__ import annotations
 
 import argparse
+import socket
 import statistics
 import threading
 import time
@@ -20,6 +21,7 @@ import torch
 from aifnav import protocol, transport
 from aifnav.models.policy.config import model_config
 from aifnav.models.policy.registry import POLICIES
+from services.policy.service import serve  # the round trip through the service itself
 
 
 def timed(fn, repeats: int) -> tuple[float, float]:
@@ -33,10 +35,6 @@ def timed(fn, repeats: int) -> tuple[float, float]:
 
 
 def zenoh_round_trip(policy, repeats: int) -> tuple[float, float]:
-    import socket
-
-    from services.policy.service import serve
-
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

@@ -26,8 +26,8 @@ rewritten in place by ``python -m aifnav.models.checkpoint convert DIR...``.
 
 from __future__ import annotations
 
-import argparse
 import json
+import sys
 from pathlib import Path
 
 import torch
@@ -280,17 +280,15 @@ def convert(path: str | Path) -> bool:
     return True
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m aifnav.models.checkpoint",
-                                     description="checkpoint maintenance")
-    sub = parser.add_subparsers(dest="command", required=True)
-    conv = sub.add_parser("convert", help="rewrite older-format checkpoints in place")
-    conv.add_argument("dirs", nargs="+")
-    args = parser.parse_args(argv)
-    for d in args.dirs:
+def main(argv: list[str]) -> int:
+    """``python -m aifnav.models.checkpoint convert DIR...`` (no argparse: models stay CLI-free)."""
+    if len(argv) < 2 or argv[0] != "convert":
+        print("usage: python -m aifnav.models.checkpoint convert DIR...", file=sys.stderr)
+        return 2
+    for d in argv[1:]:
         print(f"{d}: {'converted' if convert(d) else 'already current'}")
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(main(sys.argv[1:]))

@@ -9,20 +9,25 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
-from aifnav import presets, ros_msgs
+from aifnav import presets, protocol, ros_msgs
 from services.robot_bridge.frame import Frame
 
 log = logging.getLogger(__name__)
 
 
 class Ros2Backend:
-    """Latest camera frame, odometry and bump onsets from the robot; Twist payloads to it."""
+    """Latest camera frame, odometry and bump onsets from the robot; Twist payloads to it.
+
+    A ``backend.StreamingBackend``: the robot runs on its own clock."""
 
     name = "ros2"
 
     def __init__(self, compressed: bool = False, stamped: bool = False,
-                 camera_hw: tuple[int, int] = presets.CAMERA_HW, distro: str = "humble") -> None:
+                 camera_hw: tuple[int, int] = presets.CAMERA_HW, distro: str = "humble",
+                 image_topic: str = protocol.ROS_IMAGE) -> None:
+        self.image_topic = image_topic
         self.compressed = compressed
         self.stamped = stamped
         self.camera_hw = camera_hw
@@ -37,6 +42,10 @@ class Ros2Backend:
         self.errors = 0
 
     # ---- robot → bridge (handlers for subscribers; each raises ProtocolError on bad bytes)
+
+    def subscriptions(self) -> dict[str, Callable[[bytes], None]]:
+        return {self.image_topic: self.on_image, protocol.ROS_ODOM: self.on_odom,
+                protocol.ROS_HAZARD: self.on_hazard}
 
     def on_image(self, payload: bytes) -> None:
         if self.compressed:
@@ -76,6 +85,9 @@ class Ros2Backend:
             self._bumps_since_frame = 0
             odom = self._odom if self._odom is not None else (0.0, 0.0, 0.0)
             return Frame(self._image, odom, collision, None, self._image_stamp)
+
+    def close(self) -> None:
+        """Nothing to release: the robot's topics belong to the bridge's session."""
 
     @property
     def camera_age(self) -> float:

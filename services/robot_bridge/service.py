@@ -22,8 +22,12 @@ from pydantic import BaseModel, Field
 
 from aifnav import presets, protocol, transport
 from aifnav.episodes import EpisodeGate
+from aifnav.sim.patterns import PATTERNS
+from services.robot_bridge.backend import Backend, SteppedBackend, StreamingBackend
 from services.robot_bridge.frame import Frame
 from services.robot_bridge.player import PlanPlayer
+from services.robot_bridge.ros2 import Ros2Backend
+from services.robot_bridge.sim import SimBackend
 
 log = logging.getLogger("aifnav.bridge")
 
@@ -49,9 +53,9 @@ class BridgeConfig(BaseModel):
 
 
 class Bridge:
-    """The bridge's Zenoh wiring around a backend (``SimBackend`` or ``Ros2Backend``)."""
+    """The bridge's Zenoh wiring around a :class:`~services.robot_bridge.backend.Backend`."""
 
-    def __init__(self, session: zenoh.Session, backend, cfg: BridgeConfig) -> None:
+    def __init__(self, session: zenoh.Session, backend: Backend, cfg: BridgeConfig) -> None:
         self.session = session
         self.backend = backend
         self.cfg = cfg
@@ -81,34 +85,33 @@ class Bridge:
             session.liveliness().declare_subscriber(
                 protocol.key_alive(r, "selector", "*"), self._on_selector_liveliness),
         ]
-        if backend.name == "sim":
+        self.pub_cmd = None  # the robot's cmd_vel: streaming backends only
+        if isinstance(backend, SteppedBackend):  # the bridge drives the clock and can teleport
             self._decls.append(
                 session.declare_queryable(protocol.key_bridge_reset(r), self._on_reset))
-        else:
+            loop = self._lockstep_loop if cfg.lockstep else self._realtime_loop
+            self._loops = [loop]
+        elif isinstance(backend, StreamingBackend):  # the robot's own clock; topics in, cmd out
             ns = cfg.namespace
             self.pub_cmd = session.declare_publisher(protocol.ros_key(protocol.ROS_CMD_VEL, ns))
-            self._decls += [
-                self.pub_cmd,
-                session.declare_subscriber(protocol.ros_key(cfg.image_topic, ns),
-                                           self._ros_handler(backend.on_image, "image")),
-                session.declare_subscriber(protocol.ros_key(protocol.ROS_ODOM, ns),
-                                           self._ros_handler(backend.on_odom, "odom")),
-                session.declare_subscriber(protocol.ros_key(protocol.ROS_HAZARD, ns),
-                                           self._ros_handler(backend.on_hazard, "hazard")),
-            ]
+            self._decls.append(self.pub_cmd)
+            self._decls += [session.declare_subscriber(protocol.ros_key(topic, ns),
+                                                       self._ros_handler(handler, topic))
+                            for topic, handler in backend.subscriptions().items()]
+            self._loops = [self._control_loop, self._obs_loop]
+        else:
+            raise TypeError(f"backend must be a SteppedBackend or a StreamingBackend, got "
+                            f"{type(backend).__name__}")
         self._decls.append(transport.declare_alive(session, r, "bridge", backend.name))
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> Bridge:
-        if self.backend.name == "sim":
-            loop = self._lockstep_loop if self.cfg.lockstep else self._realtime_loop
-            self._threads.append(threading.Thread(target=loop, name="sim", daemon=True))
+        if isinstance(self.backend, SteppedBackend):  # its time is ours: publish step 0 now
             with self._sim_lock:
-                self._publish(self.backend.frame(collision=False), (0.0, 0.0))
-        else:
-            self._threads.append(threading.Thread(target=self._control_loop, daemon=True))
-            self._threads.append(threading.Thread(target=self._obs_loop, daemon=True))
+                self._publish(self.backend.frame(), (0.0, 0.0))
+        self._threads = [threading.Thread(target=loop, name=loop.__name__.strip("_"),
+                                          daemon=True) for loop in self._loops]
         for t in self._threads:
             t.start()
         log.info("bridge up: robot=%s backend=%s lockstep=%s", self.cfg.robot,
@@ -121,7 +124,7 @@ class Bridge:
         self._plan_event.set()
         for t in self._threads:
             t.join(timeout=2.0)
-        if self.backend.name != "sim":
+        if self.pub_cmd is not None:
             self.pub_cmd.put(self.backend.command(0.0, 0.0))
         for d in reversed(self._decls):
             d.undeclare()
@@ -305,20 +308,20 @@ class Bridge:
             self.stop.wait(max(0.0, next_t - time.monotonic()))
 
 
-def make_backend(cfg: BridgeConfig, start=None):
-    if cfg.backend == "sim":
-        from services.robot_bridge.sim import SimBackend
+BACKENDS: dict[str, type] = {"sim": SimBackend, "ros2": Ros2Backend}
 
+
+def make_backend(cfg: BridgeConfig, start=None) -> Backend:
+    if cfg.backend == "sim":
         return SimBackend(variant=cfg.variant, seed=cfg.seed, start=start)
     if cfg.backend == "ros2":
-        from services.robot_bridge.ros2 import Ros2Backend
-
-        return Ros2Backend(compressed=cfg.compressed, stamped=cfg.stamped, distro=cfg.distro)
-    raise ValueError(f"backend must be 'sim' or 'ros2', got {cfg.backend!r}")
+        return Ros2Backend(compressed=cfg.compressed, stamped=cfg.stamped, distro=cfg.distro,
+                           image_topic=cfg.image_topic)
+    raise ValueError(f"backend must be one of {list(BACKENDS)}, got {cfg.backend!r}")
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", choices=["sim", "ros2"], default="sim")
+    parser.add_argument("--backend", choices=list(BACKENDS), default="sim")
     parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
     clock = parser.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
@@ -345,8 +348,6 @@ def run(args: argparse.Namespace) -> int:
                        stamped=args.stamped, distro=args.distro, control_hz=args.control_hz)
     start = None
     if args.start_pattern is not None:
-        from aifnav.sim.patterns import PATTERNS
-
         p = PATTERNS[args.start_pattern]
         start = (p.x, p.y, p.yaw)
     backend = make_backend(cfg, start)
@@ -355,6 +356,5 @@ def run(args: argparse.Namespace) -> int:
         bridge = Bridge(session, backend, cfg).start()
         stop.wait()
         bridge.close()
-    if hasattr(backend, "close"):
-        backend.close()
+    backend.close()
     return 0

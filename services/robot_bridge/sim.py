@@ -11,11 +11,15 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 from aifnav import presets
+from aifnav.sim.patterns import PATTERNS
+from aifnav.sim.room import Room
 from services.robot_bridge.frame import Frame
 
 
 class SimBackend:
-    """A MuJoCo room; ``step`` advances it by one model step under one command."""
+    """A MuJoCo room; ``step`` advances it by one model step under one command.
+
+    A ``backend.SteppedBackend``: the bridge drives its clock."""
 
     name = "sim"
 
@@ -28,8 +32,6 @@ class SimBackend:
         self.variant = variant
         self.room = self._call(self._make_room, variant)
         if start is None:
-            from aifnav.sim.patterns import PATTERNS
-
             p = PATTERNS[1]
             start = (p.x, p.y, p.yaw)
         self._call(self.room.reset, start)
@@ -37,9 +39,7 @@ class SimBackend:
     def _call(self, fn, *args):
         return self._worker.submit(fn, *args).result()
 
-    def _make_room(self, variant: str):
-        from aifnav.sim.room import Room
-
+    def _make_room(self, variant: str) -> Room:
         return Room(variant=variant, camera_hw=self.camera_hw, seed=self.seed)
 
     def _reset(self, pose, variant):
@@ -70,8 +70,9 @@ class SimBackend:
     def step(self, v: float, w: float, dt: float) -> Frame:
         return self._call(self._step, v, w, dt)
 
-    def frame(self, collision: bool) -> Frame:
-        return self._call(self._frame, collision)
+    def frame(self) -> Frame:
+        """The view now; no contact began since the last frame (``step`` reports those)."""
+        return self._call(self._frame, False)
 
     @property
     def collisions(self) -> int:

@@ -1,0 +1,57 @@
+"""The bridge's ``Backend`` protocol: what it needs of a robot, simulated or real (DESIGN §4).
+
+Every backend hands the bridge frames (:class:`Frame`: camera, odometry, contact onsets) and
+says its name (the liveliness kind ``alive/bridge/<name>``). How time passes is what tells the
+two kinds apart, and the bridge picks its loops by that, never by a backend's name:
+
+- a :class:`SteppedBackend` (``sim``) lets the bridge drive its clock: one ``step`` per model step
+  (lockstep or real time), and ``reset`` teleports the robot (``bridge/reset``);
+- a :class:`StreamingBackend` (``ros2``) runs on its own clock: the robot's topics come in through
+  ``subscriptions`` and velocity commands go out as the payloads ``command`` encodes.
+
+No Zenoh here: the bridge declares what a backend asks for.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol, runtime_checkable
+
+from services.robot_bridge.frame import Frame
+
+
+@runtime_checkable
+class Backend(Protocol):
+    name: str
+    collisions: int  # contact onsets since the backend started
+
+    def frame(self) -> Frame | None:
+        """The newest frame, its ``collision`` true when a contact began since the previous
+        frame; None while the robot has not produced one yet."""
+        ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class SteppedBackend(Backend, Protocol):
+    def step(self, v: float, w: float, dt: float) -> Frame:
+        """Advance ``dt`` seconds under command (v, w) and return the frame at the end."""
+        ...
+
+    def reset(self, pose: tuple[float, float, float], variant: str | None = None) -> Frame:
+        """Teleport to ``pose`` (in room ``variant``); raises ValueError for a bad pose."""
+        ...
+
+
+@runtime_checkable
+class StreamingBackend(Backend, Protocol):
+    errors: int  # malformed messages from the robot
+
+    def subscriptions(self) -> dict[str, Callable[[bytes], None]]:
+        """Robot topic (ROS name) → handler of its payloads; handlers raise ProtocolError."""
+        ...
+
+    def command(self, v: float, w: float) -> bytes:
+        """The payload that commands velocity (v, w) on the robot's ``cmd_vel``."""
+        ...
