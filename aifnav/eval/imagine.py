@@ -175,8 +175,6 @@ def plot_pca(path: Path, panels: list[tuple[str, object]], loop, title: str) -> 
     """3-D PCA panels. Per panel: roughness = mean step along the loop / spread of all points
     (lower: smoother), closure = |end − start| of the loop / spread (lower: closes)."""
     matplotlib.use("Agg")
-    import numpy as np
-
     s, e = loop
     fig = plt.figure(figsize=(4.2 * len(panels), 4.2))
     stats = {}
@@ -228,8 +226,6 @@ def save_strip(path: Path, real, preds: dict, observe: int, every: int = 20) -> 
 
 def run(args: argparse.Namespace) -> int:
     matplotlib.use("Agg")
-    import numpy as np
-
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

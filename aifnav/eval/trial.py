@@ -12,6 +12,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from aifnav.sim.room import Room
+
 log = logging.getLogger(__name__)
 
 
@@ -49,8 +51,6 @@ class TrialResult:
 
 def render_goal(pose: tuple[float, float, float], variant: str = "main") -> np.ndarray:
     """The goal image o_g: the camera view at ``pose`` in room ``variant``. (240, 320, 3)"""
-    from aifnav.sim.room import Room
-
     room = Room(variant=variant)
     try:
         room.reset(pose)

@@ -24,6 +24,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 def goal_image(args: argparse.Namespace):
     """(240, 320, 3) RGB from a file or a sim pattern; errors name the argument."""
     if args.pattern is not None:
+        # here, not at the top: only --pattern needs MuJoCo, a real robot's user has none
         from aifnav.sim.render import render_pattern
 
         return render_pattern(args.pattern, variant=args.variant), f"pattern {args.pattern}"
