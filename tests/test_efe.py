@@ -1,4 +1,4 @@
-"""services/selector/efe.py: the precision schedule (eq. precision), G and argmin."""
+"""aifnav/models/efe.py: the precision schedule (eq. precision), G and argmin."""
 
 from __future__ import annotations
 

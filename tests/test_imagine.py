@@ -1,4 +1,4 @@
-"""EFE terms by latent imagination (services/worldmodel/imagine.py): the batched rollout equals a
+"""EFE terms by latent imagination (models/worldmodel/imagine.py): the batched rollout equals a
 plain per-candidate, per-sample loop fed the same noise; determinism; shapes; input errors."""
 
 from __future__ import annotations

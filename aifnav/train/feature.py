@@ -21,11 +21,10 @@ import torch
 from aifnav import presets
 from aifnav.data.dataset import Dataset
 from aifnav.data.windows import split_episodes
-from aifnav.models import checkpoint
 from aifnav.models.worldmodel.config import FeatureConfig, FeatureTrainConfig
 from aifnav.models.worldmodel.feature import FeatureEncoder, feature_mse, odom_distance, spearman
 from aifnav.models.worldmodel.registry import count_parameters
-from aifnav.train.loop import TrainLoop, columns
+from aifnav.train.loop import TrainLoop, columns, saved_configs
 
 log = logging.getLogger(__name__)
 
@@ -85,9 +84,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     resume = args.resume and (out / "config.json").is_file()
     if resume:
-        info = checkpoint.read_meta(out)
-        cfg = FeatureConfig.model_validate(info["model"])
-        tcfg = FeatureTrainConfig.model_validate(info["train"])
+        info, cfg, tcfg = saved_configs(out, FeatureConfig, FeatureTrainConfig)
         preset = info.get("preset", args.preset)
     else:
         cfg = presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, args.preset)

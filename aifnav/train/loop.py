@@ -134,6 +134,13 @@ def columns(keys: Sequence[str]) -> Callable[[list[dict]], dict[str, dict[str, S
 # ------------------------------------------------------------------ the loop
 
 
+def saved_configs(out: str | Path, model_cls: type, train_cls: type) -> tuple[dict, object, object]:
+    """(meta, model config, train config) of the checkpoint in ``out``: what ``--resume``
+    continues with, whatever the flags or the preset say now."""
+    meta = checkpoint.read_meta(out)
+    return meta, model_cls.model_validate(meta["model"]), train_cls.model_validate(meta["train"])
+
+
 class TrainLoop:
     """Updates, budget, curves, checkpoints, resume and progress of one training run."""
 

@@ -7,10 +7,11 @@ a_{t-2}, a_{t-1} and the images o_{t-1}, o_t (a_t is the command executed from f
 a_{t-1} took o_{t-1} to o_t). Before an episode's first frame the robot stood still: past actions
 there are zero and o_{t-1} repeats o_t. The last episode is held out for validation (and eval).
 
-Outputs in ``--out``: the checkpoint (see checkpoint.py), ``loss.csv`` (step, epoch, split, loss)
-and ``loss.png``. ``--resume`` continues from the checkpoint there with its optimizer and EMA;
-``--state-dir`` keeps the resume state (raw weights, optimizer) out of a deployable ``--out``. The
-loop itself (AdamW, schedule, clipping, EMA, time budget, curves, resume) is ``aifnav.train.loop``.
+Outputs in ``--out``: the checkpoint (``aifnav.models.checkpoint``), ``loss.csv`` (step, epoch,
+split, loss) and ``loss.png``. ``--resume`` continues from the checkpoint there with its optimizer
+and EMA; ``--state-dir`` keeps the resume state (raw weights, optimizer) out of a deployable
+``--out``. The loop itself (AdamW, schedule, clipping, EMA, time budget, curves, resume) is
+``aifnav.train.loop``.
 
 ``--init-encoder CKPT`` starts the observation encoder from another policy checkpoint (a trained
 GSP) and then trains everything end to end. A CPU-budget measure, not the paper's: the ε-prediction
@@ -36,7 +37,7 @@ from aifnav.models import checkpoint
 from aifnav.models.policy.config import model_config, train_config
 from aifnav.models.policy.registry import POLICIES, TRAINABLE
 from aifnav.presets import PRESET_NAMES
-from aifnav.train.loop import EMA, TrainLoop, series
+from aifnav.train.loop import EMA, TrainLoop, saved_configs, series
 
 log = logging.getLogger(__name__)
 
@@ -149,13 +150,12 @@ def train(kind: str, data: str | Path, out: str | Path, preset: str = "cpu", res
     """Train and checkpoint; returns {"step", "epoch", "train_loss", "val_loss"}."""
     out = Path(out)
     if resume:
-        meta = checkpoint.read_meta(out)
-        if meta["kind"] != kind:
-            raise ValueError(f"--resume: {out} holds a {meta['kind']!r} checkpoint, not {kind!r}")
-        cfg = type(model_config(kind)).model_validate(meta["model"])
+        kind_saved = checkpoint.read_meta(out)["kind"]
+        if kind_saved != kind:
+            raise ValueError(f"--resume: {out} holds a {kind_saved!r} checkpoint, not {kind!r}")
+        meta, cfg, tcfg = saved_configs(out, type(model_config(kind)), type(train_config(kind)))
         if state_dir is None:
             state_dir = checkpoint.state_path(out, meta)
-        tcfg = type(train_config(kind)).model_validate(meta["train"])
     else:
         cfg, tcfg = model_config(kind, preset), train_config(kind, preset)
     overrides = {}

@@ -30,14 +30,13 @@ import torch
 from aifnav import presets
 from aifnav.data.dataset import Dataset
 from aifnav.data.windows import WORLD_MODEL_WINDOWS, Windowing, WindowView, split_episodes
-from aifnav.models import checkpoint
 from aifnav.models.worldmodel.config import (
     WorldModelConfig,
     WorldModelTrainConfig,
     world_model_config,
 )
 from aifnav.models.worldmodel.registry import WORLD_MODELS, build_world_model, count_parameters
-from aifnav.train.loop import TrainLoop, columns
+from aifnav.train.loop import TrainLoop, columns, saved_configs
 
 log = logging.getLogger(__name__)
 
@@ -79,9 +78,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     resume = args.resume and (out / "config.json").is_file()
     if resume:
-        info = checkpoint.read_meta(out)
-        cfg = WorldModelConfig.model_validate(info["model"])
-        tcfg = WorldModelTrainConfig.model_validate(info["train"])
+        info, cfg, tcfg = saved_configs(out, WorldModelConfig, WorldModelTrainConfig)
     else:
         info = {}
         cfg = world_model_config(args.model, args.preset)

@@ -17,11 +17,11 @@ Measured on the simulated room at the cpu preset (~1,400 steps), the inpainted m
 loss was the same with shuffled images (0.0766 vs 0.0767) and its best-of-8 ADE to the operator's
 path barely moved with another frame's images (0.289 vs 0.292 m): the past actions explain the near
 future so well that it ignored the camera. The paper's form is the default; at the cpu budget it
-needs ``--init-encoder`` (see train.py) to pick up the camera within 20 minutes.
+needs ``--init-encoder`` (see ``aifnav.train.policy``) to pick up the camera within 20 minutes.
 
 Training: ε-prediction MSE (eq. loss_DP) with K = 100 DDPM steps on the squared-cosine schedule
 (Diffusion Policy's default; the paper does not name one). Inference: DDIM with K = 10, all
-candidates of one call in one batched forward pass per step, EMA weights (see checkpoint.py).
+candidates of one call in one batched forward pass per step, EMA weights.
 """
 
 from __future__ import annotations

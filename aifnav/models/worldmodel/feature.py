@@ -1,7 +1,7 @@
 """Feature encoder f (Section III-E eq. EFE_sample, Section IV-F).
 
 CNN (16, 32, 64) k3 s2 p1 on 60×80 RGB, then a 3-layer MLP (1,024 hidden) to ``out_dim`` features.
-The extrinsic value is MSE(f(ô), f(o_g)); f is trained (``train_feature.py``) so that this MSE
+The extrinsic value is MSE(f(ô), f(o_g)); f is trained (``aifnav.train.feature``) so that this MSE
 approximates the odometric distance between the poses of the two images:
 
     dist(a, b) = sqrt(‖p_a − p_b‖² + (r · wrap(ψ_a − ψ_b))²)   [m],  r = ``heading_m_per_rad``
