@@ -1,8 +1,9 @@
 """The ``aifnav`` command. Thin: finds the subcommand, lets its module add flags, calls ``run``.
 
-Each command module exposes ``add_args(parser)`` and ``run(args) -> int`` and keeps heavy imports
-(torch, mujoco) inside ``run``, so ``aifnav --help`` and ``aifnav plan`` start instantly. Only the
-chosen command's module is imported.
+Each command module exposes ``add_args(parser)`` and ``run(args) -> int``. Only the chosen
+command's module is imported (by name, below: the one place that names the services' modules,
+as the entry point above every layer), so ``aifnav --help`` and ``aifnav plan`` start instantly
+whatever torch or MuJoCo the other commands import at their top.
 """
 
 from __future__ import annotations
@@ -26,9 +27,9 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("serve", "policy"): ("services.policy.service", "candidate proposals (diffusion/gsp/cem)"),
     ("serve", "worldmodel"): ("services.worldmodel.service", "belief + EFE terms"),
     ("serve", "selector"): ("services.selector.service", "EFE action selection loop"),
-    ("train", "worldmodel"): ("services.worldmodel.train", "train MTRSSM / RSSM variants"),
-    ("train", "feature"): ("services.worldmodel.train_feature", "train the feature encoder f"),
-    ("train", "policy"): ("services.policy.train", "train the diffusion policy or GSP"),
+    ("train", "worldmodel"): ("aifnav.train.worldmodel", "train MTRSSM / RSSM variants"),
+    ("train", "feature"): ("aifnav.train.feature", "train the feature encoder f"),
+    ("train", "policy"): ("aifnav.train.policy", "train the diffusion policy or GSP"),
     ("eval", "imagine"): ("aifnav.eval.imagine", "Table I: imagination SSIM/PSNR per model"),
     ("eval", "rank"): ("aifnav.eval.rank", "does imagination tell where candidates lead (sim)"),
     ("eval", "policy"): ("aifnav.eval.policy", "Fig. 6: candidate trajectories and diversity"),

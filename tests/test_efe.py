@@ -1,4 +1,4 @@
-"""services/selector/efe.py: the precision schedule (eq. precision), G and argmin."""
+"""aifnav/models/efe.py: the precision schedule (eq. precision), G and argmin."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from services.selector.efe import MODES, combine, precision, select
+from aifnav.models.efe import MODES, combine, precision, select
 
 
 def test_precision_values():

@@ -10,12 +10,12 @@ import pytest
 import torch
 
 from aifnav.eval import rank
-from aifnav.presets import apply_preset
-from services.policy.config import model_config
-from services.policy.registry import POLICIES
-from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig, world_model_config
-from services.worldmodel.feature import FeatureEncoder
-from services.worldmodel.registry import build_world_model
+from aifnav.models.policy.config import model_config
+from aifnav.models.policy.registry import POLICIES
+from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
+from aifnav.models.worldmodel.feature import FeatureEncoder
+from aifnav.models.worldmodel.registry import build_world_model
+from aifnav.presets import FEATURE_PRESETS, apply_preset
 
 
 def args(**kw) -> argparse.Namespace:

@@ -11,11 +11,13 @@ import torch
 from worldmodel_util import make_dataset
 
 from aifnav.data.motion import achieved_actions
-from services.worldmodel.action_input import action_input
-from services.worldmodel.config import world_model_config
-from services.worldmodel.feature import FeatureEncoder
-from services.worldmodel.imagine import efe_terms
-from services.worldmodel.registry import build_world_model
+from aifnav.models.checkpoint import load_world_model
+from aifnav.models.worldmodel.action_input import action_input
+from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
+from aifnav.models.worldmodel.feature import FeatureEncoder
+from aifnav.models.worldmodel.imagine import efe_terms
+from aifnav.models.worldmodel.registry import build_world_model
+from aifnav.presets import FEATURE_PRESETS, apply_preset
 
 OPTIONS = {"action_norm": True, "overshoot": 3, "overshoot_recon": 1.0, "feature_head": 8}
 
@@ -86,9 +88,6 @@ def test_extrinsic_from_the_head_reads_the_state_not_the_pixels():
     torch.manual_seed(0)
     cfg = world_model_config("mtrssm", "tiny", **OPTIONS, extrinsic_source="head")
     model = build_world_model(cfg).eval()
-    from aifnav.presets import apply_preset
-    from services.worldmodel.config import FEATURE_PRESETS, FeatureConfig
-
     feature = FeatureEncoder(apply_preset(FeatureConfig(), FEATURE_PRESETS, "tiny")).eval()
     cands = torch.rand(3, 5, 2)
     goal = torch.randn(8)
@@ -130,8 +129,6 @@ def test_train_cli_with_options(tmp_path):
     header = (out / "loss.csv").read_text().splitlines()[0].split(",")
     rows = [r.split(",") for r in (out / "loss.csv").read_text().splitlines()[1:]]
     assert all(r[header.index("os_kl")] and r[header.index("feat")] for r in rows)
-    from services.worldmodel.checkpoint import load_world_model
-
     model = load_world_model(out)
     assert model.cfg.extrinsic_source == "head" and model.feature_head is not None
     with pytest.raises(ValueError, match="no_such_field"):

@@ -41,6 +41,20 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.stats import spearmanr
+from tqdm import tqdm
+
+from aifnav.atomic import write_atomic
+from aifnav.data.dataset import resize
+from aifnav.models.checkpoint import load_feature, load_policy, load_world_model
+from aifnav.models.efe import combine
+from aifnav.models.worldmodel.belief import sample_st
+from aifnav.models.worldmodel.feature import feature_mse
+from aifnav.models.worldmodel.imagine import draw_noise, efe_terms
+from aifnav.sim import patterns
+from aifnav.sim.geodesic import GoalDistance
+from aifnav.sim.room import Room
+from aifnav.sim.teleop import RoamingTeleop
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +101,6 @@ class State:
 def drive(room, pose, actions, hw) -> tuple[np.ndarray, tuple, int]:
     """Frames (T, h, w, 3) after each step of ``actions`` (T, 2) from ``pose``, the end pose and
     the collision onsets on the way."""
-    from aifnav.data.dataset import resize
 
     room.reset(pose)
     frames, hits = [], 0
@@ -98,13 +111,6 @@ def drive(room, pose, actions, hw) -> tuple[np.ndarray, tuple, int]:
 
 
 def sample_states(policy, args, hw=(60, 80)) -> list[State]:
-    from tqdm import tqdm
-
-    from aifnav.data.dataset import resize
-    from aifnav.sim import patterns
-    from aifnav.sim.geodesic import GoalDistance
-    from aifnav.sim.room import Room
-    from aifnav.sim.teleop import RoamingTeleop
 
     rng = np.random.default_rng(args.seed)
     room = Room(args.variant, seed=args.seed)
@@ -173,8 +179,6 @@ def warm_belief(model, state: State, seed: int):
 def imagine_frames(model, belief, actions: torch.Tensor, seed: int) -> torch.Tensor:
     """One open-loop rollout per row of ``actions`` (C, T, 2), all with the same sampling noise:
     decoded frames (C, T, 3, H, W)."""
-    from services.worldmodel.belief import sample_st
-    from services.worldmodel.imagine import draw_noise
 
     c, t = actions.shape[:2]
     gen = torch.Generator().manual_seed(seed)
@@ -193,7 +197,6 @@ def imagine_frames(model, belief, actions: torch.Tensor, seed: int) -> torch.Ten
 def rendered_terms(model, feature, belief, state: State, goal_f: torch.Tensor, seed: int):
     """The EFE terms on the rendered frames: extrinsic MSE(f(o_τ), f(o_g)) and epistemic
     KL[q ‖ p] while filtering them with the candidate actions. Two (C,) arrays (means over τ)."""
-    from services.worldmodel.feature import feature_mse
 
     c, t = state.candidates.shape[:2]
     frames = to_tensor(state.cand_frames)  # (C, T, 3, H, W)
@@ -210,8 +213,6 @@ def rendered_terms(model, feature, belief, state: State, goal_f: torch.Tensor, s
 
 def spearman(a, b) -> float:
     """Spearman's ρ with average ranks for ties; NaN when either side is constant."""
-    from scipy.stats import spearmanr
-
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if np.ptp(a) < 1e-12 or np.ptp(b) < 1e-12:
         return float("nan")
@@ -219,8 +220,6 @@ def spearman(a, b) -> float:
 
 
 def evaluate_model(model, feature, states: list[State], args) -> tuple[dict, list]:
-    from services.selector.efe import combine
-    from services.worldmodel.imagine import efe_terms
 
     cmd_names = list(COMMANDS)
     pairs = [(i, j) for i in range(len(cmd_names)) for j in range(i + 1, len(cmd_names))]
@@ -367,9 +366,6 @@ def table(results: dict, args) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aifnav.atomic import write_atomic
-    from services.policy.checkpoint import load_policy
-    from services.worldmodel.checkpoint import load_feature, load_world_model
 
     torch.set_num_threads(args.threads)
     out = Path(args.out)

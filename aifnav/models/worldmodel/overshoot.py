@@ -8,8 +8,9 @@ be. Both options below are beyond the paper and off in its preset (DESIGN §7):
 - *latent overshooting* (Hafner et al., PlaNet, 2019, eq. 7): from every filtered state z_t of a
   chunk, roll the prior open-loop with the recorded actions for k = 1…K steps and pull the k-step
   prior of s^l towards the (stop-gradient) posterior that saw o_{t+k}:
-  ``KL[sg(q(s^l_{t+k} | o_≤t+k)) ‖ p(s^l_{t+k} | z_t, a_{t:t+k})]``, averaged over depths; optionally the decoder's image term on a random subset of the
-  open-loop states (``overshoot_recon``), so imagined frames, not only latents, move;
+  ``KL[sg(q(s^l_{t+k} | o_≤t+k)) ‖ p(s^l_{t+k} | z_t, a_{t:t+k})]``, averaged over depths;
+  optionally the decoder's image term on a random subset of the open-loop states
+  (``overshoot_recon``), so imagined frames, not only latents, move;
 - a *feature head*: an MLP from the state [d^h, s^h, d^l, s^l] to f(o_t), the feature encoder's
   output for the real frame, trained on filtered and open-loop states alike. The extrinsic term
   can then read MSE(head(z), f(o_g)) from the imagined state (``extrinsic_source = "head"``)
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-from services.worldmodel.belief import Belief, kl_categorical, sample_st
+from aifnav.models.worldmodel.belief import Belief, kl_categorical, sample_st
 
 
 def flat(b: Belief) -> Belief:

@@ -17,8 +17,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from services.worldmodel.action_input import action_input
-from services.worldmodel.belief import (
+from aifnav.models.worldmodel.action_input import action_input
+from aifnav.models.worldmodel.belief import (
     Belief,
     imagine_step,
     kl_loss,
@@ -27,11 +27,11 @@ from services.worldmodel.belief import (
     recon_loss,
     stack_beliefs,
 )
-from services.worldmodel.config import WorldModelConfig
-from services.worldmodel.decoder import Decoder
-from services.worldmodel.encoder import Encoder
-from services.worldmodel.mtrssm import mlp
-from services.worldmodel.overshoot import extra_terms
+from aifnav.models.worldmodel.config import WorldModelConfig
+from aifnav.models.worldmodel.decoder import Decoder
+from aifnav.models.worldmodel.encoder import Encoder
+from aifnav.models.worldmodel.mtrssm import mlp
+from aifnav.models.worldmodel.overshoot import extra_terms
 
 
 class RSSM(nn.Module):
