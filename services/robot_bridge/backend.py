@@ -47,9 +47,19 @@ class SteppedBackend(Backend, Protocol):
 @runtime_checkable
 class StreamingBackend(Backend, Protocol):
     errors: int  # malformed messages from the robot
+    distro: str  # the robot's ROS 2 distribution ("humble" | "jazzy"): CDR layout, type hashes
 
     def subscriptions(self) -> dict[str, Callable[[bytes], None]]:
         """Robot topic (ROS name) → handler of its payloads; handlers raise ProtocolError."""
+        ...
+
+    def topic_types(self) -> dict[str, str]:
+        """Robot topic → its ROS type (``pkg/msg/Name``), for transports whose keys name it."""
+        ...
+
+    @property
+    def cmd_type(self) -> str:
+        """ROS type of the ``cmd_vel`` payloads ``command`` encodes."""
         ...
 
     def command(self, v: float, w: float) -> bytes:

@@ -1,7 +1,9 @@
-"""The ``ros2`` backend: a TurtleBot 4 behind ``zenoh-bridge-ros2dds`` (DESIGN §4).
+"""The ``ros2`` backend: a TurtleBot 4 behind ``zenoh-bridge-ros2dds`` or on ``rmw_zenoh``
+(DESIGN §4).
 
 No ROS install: messages are CDR, encoded and decoded with rosbags (``aifnav.ros_msgs``). This
-module holds the robot-side state and the codecs; ``service.py`` wires its handlers to Zenoh keys.
+module holds the robot-side state and the codecs; ``ros_link.py`` wires its handlers to the Zenoh
+keys of the chosen ROS transport (the type names it reports go into rmw_zenoh's keys).
 """
 
 from __future__ import annotations
@@ -46,6 +48,17 @@ class Ros2Backend:
     def subscriptions(self) -> dict[str, Callable[[bytes], None]]:
         return {self.image_topic: self.on_image, protocol.ROS_ODOM: self.on_odom,
                 protocol.ROS_HAZARD: self.on_hazard}
+
+    def topic_types(self) -> dict[str, str]:
+        """ROS type of each topic in :meth:`subscriptions` (``pkg/msg/Name``)."""
+        image = ros_msgs.COMPRESSED_IMAGE if self.compressed else ros_msgs.IMAGE
+        return {self.image_topic: image, protocol.ROS_ODOM: ros_msgs.ODOMETRY,
+                protocol.ROS_HAZARD: ros_msgs.HAZARD_DETECTION_VECTOR}
+
+    @property
+    def cmd_type(self) -> str:
+        """ROS type of what :meth:`command` encodes."""
+        return ros_msgs.TWIST_STAMPED if self.stamped else ros_msgs.TWIST
 
     def on_image(self, payload: bytes) -> None:
         if self.compressed:

@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import threading
 import time
+from typing import Literal
 
 import numpy as np
 import zenoh
@@ -23,6 +25,7 @@ from pydantic import BaseModel, Field
 from aifnav import presets, protocol, transport
 from aifnav.episodes import EpisodeGate
 from aifnav.sim.patterns import PATTERNS
+from services.robot_bridge import ros_link
 from services.robot_bridge.backend import Backend, SteppedBackend, StreamingBackend
 from services.robot_bridge.frame import Frame
 from services.robot_bridge.player import PlanPlayer
@@ -42,6 +45,8 @@ class BridgeConfig(BaseModel):
     encoding: str = "jpeg"
     jpeg_quality: int = 90
     # ros2 backend
+    ros_transport: Literal["ros2dds", "rmw_zenoh"] = "ros2dds"
+    domain_id: int = Field(default=0, ge=0, le=232)  # ROS_DOMAIN_ID (rmw_zenoh keys)
     namespace: str = ""
     image_topic: str = protocol.ROS_IMAGE
     compressed: bool = False
@@ -92,12 +97,11 @@ class Bridge:
             loop = self._lockstep_loop if cfg.lockstep else self._realtime_loop
             self._loops = [loop]
         elif isinstance(backend, StreamingBackend):  # the robot's own clock; topics in, cmd out
-            ns = cfg.namespace
-            self.pub_cmd = session.declare_publisher(protocol.ros_key(protocol.ROS_CMD_VEL, ns))
+            handlers = {topic: self._ros_handler(handler, topic)
+                        for topic, handler in backend.subscriptions().items()}
+            self.pub_cmd = ros_link.open_link(session, backend, handlers, cfg.ros_transport,
+                                              cfg.namespace, cfg.domain_id)
             self._decls.append(self.pub_cmd)
-            self._decls += [session.declare_subscriber(protocol.ros_key(topic, ns),
-                                                       self._ros_handler(handler, topic))
-                            for topic, handler in backend.subscriptions().items()]
             self._loops = [self._control_loop, self._obs_loop]
         else:
             raise TypeError(f"backend must be a SteppedBackend or a StreamingBackend, got "
@@ -331,7 +335,14 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variant", default="main", choices=["main", "unseen"])
     parser.add_argument("--start-pattern", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--namespace", default="", help="ros2: zenoh-bridge-ros2dds namespace")
+    parser.add_argument("--ros-transport", choices=ros_link.ROS_TRANSPORTS, default="ros2dds",
+                        help="ros2: zenoh-bridge-ros2dds on the robot (ros2dds) or the robot's "
+                             "nodes on rmw_zenoh_cpp (rmw_zenoh)")
+    parser.add_argument("--domain-id", type=int,
+                        default=int(os.environ.get("ROS_DOMAIN_ID", "0") or 0),
+                        help="ros2 + rmw_zenoh: ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or 0)")
+    parser.add_argument("--namespace", default="",
+                        help="ros2: the robot's namespace (zenoh-bridge-ros2dds or ROS)")
     parser.add_argument("--image-topic", default=protocol.ROS_IMAGE)
     parser.add_argument("--compressed", action="store_true",
                         help="ros2: the image topic is sensor_msgs/CompressedImage")
@@ -345,7 +356,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = BridgeConfig(robot=args.robot, backend=args.backend, lockstep=args.lockstep,
                        variant=args.variant, seed=args.seed, namespace=args.namespace,
                        image_topic=args.image_topic, compressed=args.compressed,
-                       stamped=args.stamped, distro=args.distro, control_hz=args.control_hz)
+                       stamped=args.stamped, distro=args.distro, control_hz=args.control_hz,
+                       ros_transport=args.ros_transport, domain_id=args.domain_id)
     start = None
     if args.start_pattern is not None:
         p = PATTERNS[args.start_pattern]
