@@ -36,6 +36,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("eval", "nav"): ("aifnav.eval.nav", "navigation trials over Zenoh, paper tables"),
     ("goal", "set"): ("services.client.goal", "set the goal image"),
     ("plan",): ("services.client.plan", "print the selector's current plan report"),
+    ("view",): ("services.view.service", "live view in Foxglove (WebSocket), --record FILE.mcap"),
+    ("view", "render"): ("aifnav.view.replay", "draw a recorded view's MCAP as one picture"),
     ("episode", "reset"): ("services.client.episode", "start a new episode"),
 }
 

@@ -22,7 +22,7 @@ from PIL import Image
 
 from aifnav import transport
 from aifnav.eval.nav import in_goal_fn, plot_trial
-from aifnav.eval.trial import TrialSpec, render_goal, run_trial
+from aifnav.eval.trial import TrialRecorder, TrialSpec, render_goal, run_trial
 from aifnav.sim.patterns import CASES, PATTERNS
 from aifnav.stack import METHODS, Stack
 
@@ -41,6 +41,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=int, default=1000)
     parser.add_argument("--method", default="ours")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--record", default=None, metavar="DIR",
+                        help="record the episode as DIR/case_<case>_0.mcap (Foxglove)")
 
 
 def plot_values(reports: list[dict], out: Path) -> None:
@@ -104,7 +106,9 @@ def run(args: argparse.Namespace) -> int:
             client.wait_for(["bridge", "policy", "worldmodel", "selector"], timeout=300)
             client.watch_obs(on_obs)
             goal_rgb = render_goal(spec.goal)
-            result = run_trial(client, spec, goal_rgb, args.max_steps, in_goal_fn(spec))
+            recorder = TrialRecorder(client, args.record) if args.record else None
+            result = run_trial(client, spec, goal_rgb, args.max_steps, in_goal_fn(spec),
+                               recorder=recorder)
         finally:
             client.close()
     plot_trial(result, out / "trajectory.png")

@@ -10,7 +10,10 @@ import zenoh
 from e2e_util import tiny_models
 
 from aifnav import transport
+from aifnav.eval.trial import TrialRecorder, TrialSpec
 from aifnav.stack import Stack, StackSpec
+from aifnav.view.channels import TOPICS
+from aifnav.view.replay import read_mcap
 from services.client.service import Client
 
 START = (2.8, 1.2, 0.0)
@@ -39,16 +42,26 @@ def test_processes_plan_and_a_killed_world_model_stops_the_robot(models, tmp_pat
         client = Client(session)
         try:
             client.wait_for(["bridge", "policy", "worldmodel", "selector"], timeout=90)
-            client.set_goal(np.full((240, 320, 3), 90, np.uint8), "grey")
+            # the episode is recorded as eval nav / demo --record do it
+            recorder = TrialRecorder(client, tmp_path / "record")
+            recorder.begin(TrialSpec("e2e", START, START, False, episode=7))
+            recorder.on_goal(client.set_goal(np.full((240, 320, 3), 90, np.uint8), "grey"))
             client.reset_episode(7)
             time.sleep(0.3)
             client.bridge_reset(START, 7)
             # plans arrive and are executed: the robot moves under planned commands
             report = _wait(lambda: (r := client.plan_report()).status == "ok" and r, 60,
                            "a first plan")
+            recorder.on_report(report)
             assert report.candidates.shape == (8, 66, 2) and report.G.shape == (8,)
             assert report.policy_kind == "diffusion" and report.world_model == "mtrssm"
-            _wait(lambda: client.plan_report().n >= 1, 60, "a second decision")
+            recorder.on_report(_wait(lambda: (r := client.plan_report()).n >= 1 and r, 60,
+                                     "a second decision"))
+            recorder.end()
+            rec = read_mcap(tmp_path / "record" / "case_e2e_0.mcap")
+            assert set(rec) == set(TOPICS.values())  # every channel present and decoded
+            assert len(rec[TOPICS["efe"]]) >= 1 and len(rec[TOPICS["camera"]]) >= 2
+            assert len(rec[TOPICS["plan"]][0].message.entities[0].lines) == 8
             moving = _wait(lambda: client.bridge_state().last_cmd != (0.0, 0.0) and True, 30,
                            "a moving robot")
             assert moving

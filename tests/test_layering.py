@@ -18,7 +18,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("base", ("aifnav", "aifnav.presets", "aifnav.protocol", "aifnav.atomic", "aifnav.episodes")),
     ("wire", ("aifnav.transport", "aifnav.stack", "aifnav.router")),
     ("sim", ("aifnav.sim",)),
-    ("data", ("aifnav.data", "aifnav.ros_msgs", "aifnav.rmw_zenoh")),
+    ("data", ("aifnav.data", "aifnav.ros_msgs", "aifnav.rmw_zenoh", "aifnav.view")),
     ("models", ("aifnav.models",)),
     ("train", ("aifnav.train",)),
     ("eval", ("aifnav.eval",)),

@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from aifnav import protocol, transport
-from aifnav.eval.trial import TrialSpec, render_goal, run_trial
+from aifnav.eval.trial import TrialRecorder, TrialSpec, render_goal, run_trial
 from aifnav.sim import patterns as pt
 from aifnav.sim.plot import draw_room
 from aifnav.sim.room import Room
@@ -158,6 +158,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=None, help="run at most this many trials")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
+    parser.add_argument("--record", default=None, metavar="DIR",
+                        help="record every trial as DIR/case_<case>_<trial>.mcap (Foxglove)")
     transport.add_zenoh_args(parser)
 
 
@@ -183,13 +185,15 @@ def run(args: argparse.Namespace) -> int:
     session, client = open_client(args)
     try:
         client.wait_for(["bridge", "policy", "worldmodel", "selector"], timeout=180.0)
+        recorder = TrialRecorder(client, args.record) if args.record else None
         base_episode = int(time.time()) % 1_000_000 * 100
         for i, spec in enumerate(tqdm(todo, desc=f"{args.method}/{args.setting}", unit="trial")):
             if stack is not None:
                 stack.check()
             spec.episode = base_episode + 2 * i
             goal_rgb = render_goal(spec.goal, spec.goal_variant)
-            result = run_trial(client, spec, goal_rgb, args.max_steps, in_goal_fn(spec))
+            result = run_trial(client, spec, goal_rgb, args.max_steps, in_goal_fn(spec),
+                               recorder=recorder)
             row = {**result.row(), "method": args.method, "setting": args.setting,
                    "reports": result.reports}
             with jsonl.open("a") as fh:

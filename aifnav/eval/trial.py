@@ -7,12 +7,16 @@ trial polls the bridge's ground-truth path until the goal area is entered or the
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from aifnav import protocol
 from aifnav.sim.room import Room
+from aifnav.view.channels import View
 
 log = logging.getLogger(__name__)
 
@@ -59,11 +63,66 @@ def render_goal(pose: tuple[float, float, float], variant: str = "main") -> np.n
         room.close()
 
 
+class TrialRecorder:
+    """``--record DIR``: each trial's view (``aifnav.view``: camera, path, candidates, EFE) in
+    ``DIR/case_<case>_<trial>.mcap``, fed from the client as the trial runs."""
+
+    def __init__(self, client, out: str | Path) -> None:
+        self.out = Path(out)
+        self._lock = threading.Lock()
+        self._view: View | None = None
+        self._episode = -1
+        client.watch_obs(self._on_obs)
+
+    def begin(self, spec: TrialSpec) -> Path:
+        path = self.out / f"case_{spec.case_id}_{spec.trial}.mcap"
+        view = View()
+        view.record(path)
+        with self._lock:
+            self._view, self._episode = view, spec.episode
+        return path
+
+    def _on_obs(self, obs: protocol.Observation) -> None:
+        with self._lock:
+            if self._view is not None and obs.episode == self._episode:
+                self._view.on_obs(obs)
+
+    def on_goal(self, goal: protocol.Goal) -> None:
+        with self._lock:
+            if self._view is not None:
+                self._view.on_goal(goal)
+
+    def on_report(self, report: protocol.PlanReport) -> None:
+        with self._lock:
+            if self._view is not None and report.episode == self._episode:
+                self._view.on_report(report)
+
+    def end(self) -> None:
+        with self._lock:
+            view, self._view = self._view, None
+        if view is not None:
+            view.close()
+
+
 def run_trial(client, spec: TrialSpec, goal_rgb: np.ndarray, max_steps: int = 1000,
-              in_goal=None, poll_s: float = 0.05, stall_s: float = 180.0) -> TrialResult:
-    """Drive one trial through ``client`` (services.client.service.Client)."""
+              in_goal=None, poll_s: float = 0.05, stall_s: float = 180.0,
+              recorder: TrialRecorder | None = None) -> TrialResult:
+    """Drive one trial through ``client`` (services.client.service.Client); with a
+    ``recorder``, the trial is recorded as MCAP too (closed whatever happens)."""
+    if recorder is None:
+        return _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, None)
+    recorder.begin(spec)
+    try:
+        return _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, recorder)
+    finally:
+        recorder.end()
+
+
+def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, recorder):
     t0 = time.monotonic()
-    client.set_goal(goal_rgb, name=f"case {spec.case_id}")
+    goal = client.set_goal(goal_rgb, name=f"case {spec.case_id}")
+    if recorder is not None:
+        recorder.on_goal(goal)
     client.reset_episode(spec.episode)
     time.sleep(0.2)  # let every service see the new episode before the bridge's first frame
     client.bridge_reset(spec.start, spec.episode, spec.variant)
@@ -78,6 +137,8 @@ def run_trial(client, spec: TrialSpec, goal_rgb: np.ndarray, max_steps: int = 10
         path.extend(new)
         try:
             rep = client.plan_report()
+            if recorder is not None:
+                recorder.on_report(rep)
             if rep.status == "ok" and rep.episode == spec.episode and rep.G is not None:
                 reports[rep.n] = {"n": rep.n, "step": rep.step, "chosen": rep.chosen,
                                   "precision": rep.precision,
