@@ -150,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
                                     args.preset)
     if args.updates is not None:
         tcfg = tcfg.model_copy(update={"updates": args.updates})
-    model_set, train_set = parse_overrides(args.set, WorldModelConfig.model_fields,
+    model_set, train_set = parse_overrides(getattr(args, "set", []), WorldModelConfig.model_fields,
                                            WorldModelTrainConfig.model_fields)
     if model_set:
         cfg = WorldModelConfig.model_validate({**cfg.model_dump(), **model_set})
