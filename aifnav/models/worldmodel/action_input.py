@@ -22,6 +22,8 @@ def action_input(action: torch.Tensor, normalise: bool) -> torch.Tensor:
     """(…, 2) raw (v, w) → what the transition reads: itself, or each dimension in [−1, 1]."""
     if not normalise:
         return action
+    if not action.is_floating_point():  # integer limits would divide by zero
+        action = action.float()
     low = action.new_tensor(_LOW)
     high = action.new_tensor(_HIGH)
     return 2.0 * (action - low) / (high - low) - 1.0
