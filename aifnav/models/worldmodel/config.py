@@ -87,6 +87,7 @@ class WorldModelConfig(_Strict):
     overshoot: int = Field(default=0, ge=0)  # open-loop depth K of latent overshooting
     overshoot_weight: float = Field(default=1.0, ge=0.0)
     overshoot_recon: float = Field(default=0.0, ge=0.0)  # image term on open-loop states
+    overshoot_prior_grad: bool = True  # open-loop terms reach p^l through the ST sample
     feature_head: int = Field(default=0, ge=0)  # out dim of a head predicting f(o_t); 0 = none
     feature_weight: float = Field(default=1.0, ge=0.0)
     extrinsic_source: Literal["decoded", "head"] = "decoded"  # f(decoder(z)) or head(z)

@@ -15,6 +15,13 @@ be. Both options below are beyond the paper and off in its preset (DESIGN §7):
   output for the real frame, trained on filtered and open-loop states alike. The extrinsic term
   can then read MSE(head(z), f(o_g)) from the imagined state (``extrinsic_source = "head"``)
   instead of f(decoder(z)), which passes through blurred 64-step pixels.
+
+``overshoot_prior_grad``: whether the open-loop terms reach the lower prior's probabilities
+through the straight-through sample. Measured (``results/rank``): with it, the image, feature
+and KL terms of uncertain futures all flatten p^l(s^l | d^l) — prior entropy 13.6–15.0 nats vs
+11.7 without overshooting (max 16.6) — and a flat prior sampled with common noise gives the same
+imagined frames under every command. Without it the open-loop terms shape the deterministic path
+(d^l under the actions, decoder, head) and p^l is trained by the one-step KL alone, as in L_WM.
 """
 
 from __future__ import annotations
@@ -55,7 +62,10 @@ def overshoot_terms(model, seq: Belief, posts_l: torch.Tensor, actions_prev: tor
         n = t - k
         pred, prior_l, _ = model.predict(flat(start), actions_prev[:, k:].flatten(0, 1),
                                          generator=generator)
-        state = pred._replace(s_l=sample_st(prior_l, generator=generator))
+        s_l = sample_st(prior_l, generator=generator)
+        if not c.overshoot_prior_grad:
+            s_l = s_l.detach()  # the open-loop terms train the transition, not p^l's spread
+        state = pred._replace(s_l=s_l)
         target = posts_l[:, k:].flatten(0, 1).detach()
         # no free bits: the posterior is a fixed target here, so nothing can collapse, and a
         # k-step prior within 1 nat of it should still be pulled closer
