@@ -137,3 +137,29 @@ def test_train_cli_with_options(tmp_path):
     with pytest.raises(ValueError, match="feature_checkpoint"):
         main(["train", "worldmodel", "--data", str(data), "--preset", "tiny",
               "--out", str(tmp_path / "y"), "--set", "feature_head=8"])
+
+
+@pytest.mark.parametrize("prior_grad", [True, False])
+def test_overshoot_prior_grad_decides_whether_open_loop_terms_reach_the_prior(prior_grad):
+    from aifnav.models.worldmodel.belief import stack_beliefs
+    from aifnav.models.worldmodel.overshoot import overshoot_terms
+
+    torch.manual_seed(0)
+    cfg = world_model_config("mtrssm", "tiny", **OPTIONS, overshoot_weight=0.0,
+                             overshoot_prior_grad=prior_grad)
+    model = build_world_model(cfg)
+    images, acts = torch.rand(2, 6, 3, 60, 80), torch.rand(2, 6, 2)
+    gen = torch.Generator().manual_seed(1)
+    with torch.no_grad():  # a filtered chunk to start the open-loop rollouts from
+        b, seq, posts = model.initial(2), [], []
+        for t in range(6):
+            b, st = model.observe(b, acts[:, t], images[:, t], gen)
+            seq.append(b)
+            posts.append(st["post_l"])
+    total, _ = overshoot_terms(model, stack_beliefs(seq), torch.stack(posts, 1), acts, images,
+                               torch.randn(2, 6, 8), gen)
+    total.backward()
+    prior_grad_sum = sum(p.grad.abs().sum() for p in model.prior_l.parameters()
+                         if p.grad is not None)
+    assert (prior_grad_sum > 0) == prior_grad
+    assert model.f_l.lin.weight.grad[:, -2:].abs().sum() > 0  # the transition learns either way
