@@ -29,6 +29,16 @@ MAX_LINEAR = 0.3  # m/s
 MAX_ANGULAR = 1.0  # rad/s
 MIN_LINEAR = -0.1  # m/s (short reversals out of contact)
 
+# The robot-side dead-man (DESIGN §4: zero velocity within 0.5 s whatever failed). The selector
+# vouches for its plans with a heartbeat every HEARTBEAT_S; the bridge plays a plan only while the
+# last heartbeat is younger than PLAN_LEASE_S. Every Zenoh session advertises a link lease of
+# ZENOH_LEASE_MS (keep-alive every lease / ZENOH_KEEP_ALIVE), so a frozen (SIGSTOP) or unplugged
+# peer's liveliness tokens are dropped after ~0.3 s instead of zenoh's default 10 s.
+HEARTBEAT_S = 0.1
+PLAN_LEASE_S = 0.3
+ZENOH_LEASE_MS = 300
+ZENOH_KEEP_ALIVE = 4
+
 C = TypeVar("C", bound=BaseModel)
 
 

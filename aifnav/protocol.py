@@ -9,15 +9,40 @@ it got, so a service can answer ``reply_err`` with it and keep serving.
 
 from __future__ import annotations
 
+import struct
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import cv2
 import msgpack
 import numpy as np
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, ValidationError
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    ValidationError,
+    field_validator,
+)
 
 SCHEMA_VERSION = 1
 DEFAULT_ROBOT = "tb4"
+
+# Caps: every message is bounded before anything costly happens to it (issue 10). A payload or
+# field past a cap is refused with a ProtocolError naming the cap, the field and the value.
+MAX_PAYLOAD_BYTES = 8 << 20  # a whole message on the wire
+MAX_IMAGE_BYTES = 4 << 20  # one compressed image
+MAX_IMAGE_SIDE = 4096  # px, height or width
+MAX_IMAGE_PIXELS = 1920 * 1080  # checked from the declared shape and the PNG/JPEG header
+MAX_PLAN_STEPS = 256  # T_a = 32
+MAX_PLAN_S = 60.0  # one plan drives at most this long (steps × dt)
+MAX_CANDIDATES = 256  # candidates in one EFE request (CEM: 50)
+MAX_PROPOSALS = 64  # candidates asked of the policy at once (8)
+MAX_T_F = 256  # future steps of a candidate (64)
+MAX_SAMPLES = 16  # M and N each (5 × 5)
+MAX_EFE_ROLLOUT_STEPS = 1 << 17  # candidates × T_F × M × N of one request (paper: 12,800)
+MAX_ID_CHARS = 64
+MAX_TEXT_CHARS = 512
 
 
 class ProtocolError(ValueError):
@@ -73,6 +98,10 @@ def key_bridge_state(robot: str = DEFAULT_ROBOT) -> str:
     return f"{prefix(robot)}/bridge/state"
 
 
+def key_heartbeat(robot: str = DEFAULT_ROBOT) -> str:
+    return f"{prefix(robot)}/selector/heartbeat"
+
+
 def key_alive(robot: str = DEFAULT_ROBOT, service: str = "*", kind: str = "*") -> str:
     """Liveliness token of one service (``aif/<robot>/alive/<service>/<kind>``); '*' matches any."""
     return f"{prefix(robot)}/alive/{service}/{kind}"
@@ -88,6 +117,31 @@ def parse_alive(key: str) -> tuple[str, str, str]:
     if len(parts) != 5 or parts[0] != "aif" or parts[2] != "alive":
         raise ProtocolError(f"not a liveliness key: {key!r}")
     return parts[1], parts[3], parts[4]
+
+
+class Presence:
+    """Which of some services hold a liveliness token, kept from the token PUTs and DELETEs."""
+
+    def __init__(self, services: tuple[str, ...]) -> None:
+        self.kinds: dict[str, set[str]] = {s: set() for s in services}
+
+    def update(self, key: str, present: bool) -> tuple[str, bool] | None:
+        """One token change → (service, whether that service is now absent altogether), or None
+        for a key that is no token of a watched service."""
+        try:
+            _, service, kind = parse_alive(key)
+        except ProtocolError:
+            return None
+        if service not in self.kinds:
+            return None
+        (self.kinds[service].add if present else self.kinds[service].discard)(kind)
+        return service, not self.kinds[service]
+
+    def __getitem__(self, service: str) -> set[str]:
+        return self.kinds[service]
+
+    def missing(self) -> list[str]:
+        return [s for s, kinds in self.kinds.items() if not kinds]
 
 
 # ROS 2 topics as zenoh-bridge-ros2dds maps them (DESIGN §4): the topic name without its leading
@@ -139,15 +193,25 @@ NDArray = Annotated[
 
 
 def _check_shape(field: str, arr: np.ndarray, shape: tuple[int | None, ...]) -> np.ndarray:
+    """Shape, numeric dtype, then float32 and finite *after* the conversion (float64 1e300 is inf
+    as float32)."""
     if arr.ndim != len(shape) or any(s is not None and s != a
                                           for s, a in zip(shape, arr.shape, strict=True)):
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{field} must have shape {want}, got {tuple(arr.shape)}")
-    if not np.issubdtype(arr.dtype, np.number):
-        raise ValueError(f"{field} must be numeric, got dtype {arr.dtype}")
-    if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
-        raise ValueError(f"{field} must be finite, got NaN or inf")
-    return arr.astype(np.float32)
+    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise ValueError(f"{field} must be integer or float, got dtype {arr.dtype}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = arr.astype(np.float32)
+    if not np.isfinite(out).all():
+        bad = arr.reshape(-1)[~np.isfinite(out.reshape(-1))][0]
+        raise ValueError(f"{field} must be finite as float32, got {bad!r}")
+    return out
+
+
+def _cap(field: str, value: int, cap: int, what: str = "") -> None:
+    if value > cap:
+        raise ValueError(f"{field}: {what or 'value'} {value} exceeds the cap {cap}")
 
 
 # --------------------------------------------------------------------------- messages
@@ -156,7 +220,7 @@ def _check_shape(field: str, arr: np.ndarray, shape: tuple[int | None, ...]) -> 
 class Message(BaseModel):
     """Base of every message: a schema version and strict fields."""
 
-    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True, allow_inf_nan=False)
     schema_version: int = SCHEMA_VERSION
     kind: ClassVar[str] = "message"
 
@@ -170,7 +234,16 @@ class Image(BaseModel):
     model_config = ConfigDict(extra="forbid")
     encoding: Literal["jpeg", "png"]
     shape: tuple[int, int, int]
-    data: bytes
+    data: bytes = Field(max_length=MAX_IMAGE_BYTES)
+
+    @field_validator("shape")
+    @classmethod
+    def _shape_capped(cls, shape: tuple[int, int, int]) -> tuple[int, int, int]:
+        h, w, c = shape
+        if c != 3 or not (0 < h <= MAX_IMAGE_SIDE and 0 < w <= MAX_IMAGE_SIDE):
+            raise ValueError(f"must be (H, W, 3) with 0 < H, W <= {MAX_IMAGE_SIDE}, got {shape}")
+        _cap("shape", h * w, MAX_IMAGE_PIXELS, "pixel count")
+        return shape
 
     @classmethod
     def from_array(cls, rgb: np.ndarray, encoding: str = "jpeg", quality: int = 90) -> Image:
@@ -189,8 +262,27 @@ class Image(BaseModel):
         return cls(encoding=encoding, shape=tuple(rgb.shape), data=buf.tobytes())
 
     def to_array(self, field: str = "image") -> np.ndarray:
-        """→ (H, W, 3) uint8 RGB; raises ProtocolError naming ``field`` on bad bytes."""
-        bgr = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+        """→ (H, W, 3) uint8 RGB; raises ProtocolError naming ``field`` on bad bytes.
+
+        The size in the PNG/JPEG header is checked against ``shape`` before decoding, so a small
+        file that inflates to gigabytes is refused for the cost of reading its header."""
+        if not self.data:
+            raise ProtocolError(f"{field}.data is empty (0 bytes of {self.encoding})")
+        if len(self.data) > MAX_IMAGE_BYTES:
+            raise ProtocolError(f"{field}.data: {len(self.data)} bytes exceeds the cap "
+                                f"{MAX_IMAGE_BYTES}")
+        hw = image_header_size(self.data, self.encoding)
+        if hw is None:
+            raise ProtocolError(f"{field}.data has no {self.encoding} header with a size, got "
+                                f"{len(self.data)} bytes starting {self.data[:8]!r}")
+        if hw != tuple(self.shape[:2]):
+            raise ProtocolError(f"{field}.shape says {tuple(self.shape)}, the {self.encoding} "
+                                f"header says {hw[0]}x{hw[1]}")
+        try:
+            bgr = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+        except cv2.error as exc:
+            raise ProtocolError(f"{field}.data: {self.encoding} decoder failed: "
+                                f"{str(exc).strip()[:120]}") from exc
         if bgr is None:
             raise ProtocolError(f"{field}.data is not a decodable {self.encoding}, got "
                                 f"{len(self.data)} bytes starting {self.data[:8]!r}")
@@ -200,8 +292,41 @@ class Image(BaseModel):
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def image_header_size(data: bytes, encoding: str) -> tuple[int, int] | None:
+    """(H, W) from a PNG's IHDR or a JPEG's SOF marker, without decoding; None if absent."""
+    if encoding == "png":
+        if len(data) < 24 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+            return None
+        w, h = struct.unpack(">II", data[16:24])
+        return h, w
+    if len(data) < 4 or data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xDA)):  # standalone markers carry no length
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2:i + 4])
+        if marker in _JPEG_SOF:
+            if i + 9 > len(data):
+                return None
+            h, w = struct.unpack(">HH", data[i + 5:i + 9])
+            return h, w
+        i += 2 + length
+    return None
+
+
 class Pose2D(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     x: float
     y: float
     yaw: float
@@ -211,8 +336,8 @@ class Observation(Message):
     """``aif/<robot>/obs``: one camera frame per model step with what the robot did."""
 
     kind: ClassVar[str] = "obs"
-    robot: str = DEFAULT_ROBOT
-    episode: int = 0
+    robot: str = Field(default=DEFAULT_ROBOT, max_length=MAX_ID_CHARS)
+    episode: int = Field(default=0, ge=0)
     step: int = Field(ge=0)
     stamp: float
     image: Image
@@ -221,15 +346,15 @@ class Observation(Message):
     # which is what the world model's transition d^l_t = f(z_{t-1}, s^h_t, a_{t-1}) consumes.
     action: tuple[float, float] = (0.0, 0.0)
     collision: bool = False
-    plan_id: str = ""
+    plan_id: str = Field(default="", max_length=MAX_ID_CHARS)
 
 
 class Plan(Message):
     """``aif/<robot>/plan``: the first T_a steps of the chosen sequence."""
 
     kind: ClassVar[str] = "plan"
-    plan_id: str
-    episode: int = 0
+    plan_id: str = Field(max_length=MAX_ID_CHARS)
+    episode: int = Field(default=0, ge=0)
     actions: NDArray  # (T_a, 2) linear m/s, angular rad/s
     dt: float = Field(default=0.2, gt=0.0, le=5.0)
     stamp: float = 0.0
@@ -238,6 +363,23 @@ class Plan(Message):
         self.actions = _check_shape("actions", self.actions, (None, 2))
         if len(self.actions) == 0:
             raise ValueError("actions must hold at least one step, got 0")
+        _cap("actions", len(self.actions), MAX_PLAN_STEPS, "steps")
+        if len(self.actions) * self.dt > MAX_PLAN_S:
+            raise ValueError(f"actions: {len(self.actions)} steps x dt {self.dt} s = "
+                             f"{len(self.actions) * self.dt:.1f} s exceeds the cap {MAX_PLAN_S} s")
+
+
+class Heartbeat(Message):
+    """``aif/<robot>/selector/heartbeat``: the selector vouches for its plans (the dead-man).
+
+    The bridge plays a plan of ``episode`` only while the last heartbeat is younger than its
+    lease (``presets.PLAN_LEASE_S``); a selector, router or link that fails stops the robot."""
+
+    kind: ClassVar[str] = "heartbeat"
+    episode: int = Field(ge=0)
+    seq: int = Field(default=0, ge=0)
+    plan_id: str = Field(default="", max_length=MAX_ID_CHARS)
+    stamp: float = 0.0
 
 
 class Goal(Message):
@@ -245,7 +387,7 @@ class Goal(Message):
 
     kind: ClassVar[str] = "goal"
     image: Image
-    name: str = ""
+    name: str = Field(default="", max_length=MAX_TEXT_CHARS)
     stamp: float = 0.0
 
 
@@ -264,7 +406,7 @@ class ProposeRequest(Message):
     images: list[Image] = Field(min_length=2, max_length=2)  # [o_{t-1}, o_t]
     past_actions: NDArray  # (2, 2) a_{t-2}, a_{t-1}
     n: int = Field(default=0, ge=0)
-    num_candidates: int = Field(default=8, ge=1, le=256)
+    num_candidates: int = Field(default=8, ge=1, le=MAX_PROPOSALS)
     seed: int | None = None
 
     def model_post_init(self, __context: Any) -> None:
@@ -279,6 +421,14 @@ class ProposeReply(Message):
 
     def model_post_init(self, __context: Any) -> None:
         self.candidates = _check_shape("candidates", self.candidates, (None, None, 2))
+        _check_candidates("candidates", self.candidates, 2 + MAX_T_F)
+
+
+def _check_candidates(field: str, c: np.ndarray, max_t: int) -> None:
+    if c.shape[0] == 0 or c.shape[1] == 0:
+        raise ValueError(f"{field} must be non-empty, got {c.shape}")
+    _cap(field, c.shape[0], MAX_CANDIDATES, "candidate count")
+    _cap(field, c.shape[1], max_t, "steps (T_F)")
 
 
 class EfeRequest(Message):
@@ -286,8 +436,8 @@ class EfeRequest(Message):
 
     kind: ClassVar[str] = "efe_request"
     candidates: NDArray  # (n, T_F, 2)
-    M: int = Field(default=5, ge=1, le=64)
-    N: int = Field(default=5, ge=1, le=64)
+    M: int = Field(default=5, ge=1, le=MAX_SAMPLES)
+    N: int = Field(default=5, ge=1, le=MAX_SAMPLES)
     goal: Image | None = None  # None: the goal the world model holds
     seed: int | None = None
     # Wait (up to the query's timeout) until the belief has folded in this observation step, so a
@@ -297,8 +447,10 @@ class EfeRequest(Message):
 
     def model_post_init(self, __context: Any) -> None:
         self.candidates = _check_shape("candidates", self.candidates, (None, None, 2))
-        if self.candidates.shape[0] == 0 or self.candidates.shape[1] == 0:
-            raise ValueError(f"candidates must be non-empty, got {self.candidates.shape}")
+        _check_candidates("candidates", self.candidates, MAX_T_F)
+        n, t_f = self.candidates.shape[:2]
+        _cap("candidates", n * t_f * self.M * self.N, MAX_EFE_ROLLOUT_STEPS,
+             f"rollout steps {n} x T_F {t_f} x M {self.M} x N {self.N} =")
 
 
 class EfeReply(Message):
@@ -342,8 +494,9 @@ class BridgeResetRequest(Message):
 
     kind: ClassVar[str] = "bridge_reset"
     pose: Pose2D
-    episode: int = 0
-    obstacles: str = "main"  # "main" | "unseen": which room variant to load
+    episode: int = Field(default=0, ge=0)
+    # "main" | "unseen": which room variant to load
+    obstacles: str = Field(default="main", max_length=MAX_ID_CHARS)
 
 
 class Ask(Message):
@@ -384,6 +537,9 @@ def decode(cls: type[M], payload: bytes | bytearray | memoryview | None) -> M:
     """Bytes → message ``cls``; every failure is a ProtocolError naming the field and value."""
     if payload is None or len(payload) == 0:
         raise ProtocolError(f"{cls.__name__}: empty payload")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError(f"{cls.__name__}: payload of {len(payload)} bytes exceeds the cap "
+                            f"{MAX_PAYLOAD_BYTES}")
     try:
         raw = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False)
     except Exception as exc:  # noqa: BLE001 - msgpack raises many types for garbage

@@ -16,7 +16,7 @@ from contextlib import contextmanager
 
 import zenoh
 
-from aifnav import protocol
+from aifnav import presets, protocol
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +66,13 @@ def add_zenoh_args(parser: argparse.ArgumentParser,
                    help="turn off multicast scouting (tests, isolated networks)")
     g.add_argument("--no-shm", action="store_true",
                    help="turn off shared memory (benchmarks: loopback then resembles a link)")
+    g.add_argument("--lease-ms", type=int, default=presets.ZENOH_LEASE_MS,
+                   help="link lease this session advertises: a peer that stops answering (frozen, "
+                        "unplugged) is dropped after it (default %(default)s ms; a value set in "
+                        "--config wins over this default)")
+
+
+_ZENOH_DEFAULT_LEASE = "10000"
 
 
 def make_config(
@@ -75,9 +82,16 @@ def make_config(
     config_file: str | None = None,
     multicast_scouting: bool = True,
     shared_memory: bool | None = None,
+    lease_ms: int | None = presets.ZENOH_LEASE_MS,
 ) -> zenoh.Config:
-    """Build a ``zenoh.Config``: json5 file first, then each explicit setting over it."""
+    """Build a ``zenoh.Config``: json5 file first, then each explicit setting over it.
+
+    ``lease_ms`` replaces zenoh's default link lease (10 s) unless the file sets its own: the
+    dead-man (DESIGN §4) needs a frozen peer's liveliness gone in well under a second."""
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if lease_ms is not None and conf.get_json("transport/link/tx/lease") == _ZENOH_DEFAULT_LEASE:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+        conf.insert_json5("transport/link/tx/keep_alive", json.dumps(presets.ZENOH_KEEP_ALIVE))
     if mode:
         conf.insert_json5("mode", json.dumps(mode))
     if connect:
@@ -99,6 +113,7 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
         config_file=args.config,
         multicast_scouting=not args.no_multicast_scouting,
         shared_memory=False if args.no_shm else None,
+        lease_ms=getattr(args, "lease_ms", presets.ZENOH_LEASE_MS),
     )
 
 
@@ -149,6 +164,34 @@ def request(session: zenoh.Session, key: str, message, reply_cls, timeout: float
             return protocol.decode(reply_cls, reply.ok.payload.to_bytes())
         raise RemoteError(f"{key}: {reply.err.payload.to_bytes().decode('utf-8', 'replace')}")
     raise TimeoutError(f"{key}: no reply within {timeout:.1f} s")
+
+
+def request_all(session: zenoh.Session, key: str, message, reply_cls, timeout: float) -> list:
+    """One query → every well-formed reply decoded as ``reply_cls`` (errors and junk skipped)."""
+    out = []
+    for reply in session.get(key, payload=message.encode(), timeout=timeout,
+                             consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is not None:
+            try:
+                out.append(protocol.decode(reply_cls, reply.ok.payload.to_bytes()))
+            except protocol.ProtocolError as exc:
+                log.warning("%s: malformed reply ignored: %s", key, exc)
+    return out
+
+
+def recover_episode(session: zenoh.Session, robot: str,
+                    timeout: float = 1.0) -> protocol.Episode | None:
+    """The running episode as the services holding it answer on ``episode`` (newest stamp), so a
+    restarted service rejoins it; None when nobody holds one."""
+    held = request_all(session, protocol.key_episode(robot), protocol.Ask(), protocol.Episode,
+                       timeout)
+    return max(held, key=lambda e: e.stamp) if held else None
+
+
+def recover_goal(session: zenoh.Session, robot: str, timeout: float = 1.0) -> protocol.Goal | None:
+    """The goal as the services holding it answer on ``goal`` (newest stamp); None if nobody."""
+    held = request_all(session, protocol.key_goal(robot), protocol.Ask(), protocol.Goal, timeout)
+    return max(held, key=lambda g: g.stamp) if held else None
 
 
 class RemoteError(RuntimeError):

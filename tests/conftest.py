@@ -65,3 +65,41 @@ def wait_alive(session, key: str, timeout: float = 10.0) -> None:
             return
         time.sleep(0.05)
     raise TimeoutError(f"no liveliness token {key}")
+
+
+class Heartbeats:
+    """Stands in for the selector's dead-man heartbeat (``selector/heartbeat``, every 0.1 s) in
+    tests that publish plans themselves: without it the bridge stops a plan after its lease."""
+
+    def __init__(self, session, episode: int = 0, robot: str = "tb4") -> None:
+        import threading
+
+        from aifnav import protocol
+
+        self.session, self.episode, self.robot = session, episode, robot
+        self._stop = threading.Event()
+        self._key = protocol.key_heartbeat(robot)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import time
+
+        from aifnav import protocol
+
+        seq = 0
+        while not self._stop.is_set():
+            self.session.put(self._key, protocol.Heartbeat(episode=self.episode, seq=seq,
+                                                           stamp=time.time()).encode())
+            seq += 1
+            self._stop.wait(0.1)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def __enter__(self) -> Heartbeats:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -10,6 +10,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from conftest import Heartbeats
 
 from aifnav import protocol, ros_msgs, transport
 from services.robot_bridge.ros2 import Ros2Backend
@@ -70,7 +71,9 @@ def robot_net(endpoint):
     user.declare_subscriber(protocol.key_obs(), lambda s: obs.append(
         protocol.decode(protocol.Observation, s.payload.to_bytes())))
     time.sleep(1.0)
+    beats = Heartbeats(user, episode=0)
     yield bot, bridge, user, obs
+    beats.stop()
     bridge.close()
     for s in (user, bridge_session):
         s.close()
@@ -161,3 +164,49 @@ def test_malformed_state_query_is_answered_with_an_error(robot_net):
     replies = list(user.get(protocol.key_bridge_state(), payload=b"\x93junk", timeout=2.0))
     assert replies and replies[0].err is not None
     assert b"BridgeStateRequest" in replies[0].err.payload.to_bytes()
+
+
+def _first_zero_after(bot, t0):
+    zeros = [c for c in bot.commands_since(t0) if c[1] == 0.0 and c[2] == 0.0]
+    assert zeros, "no zero velocity was sent"
+    assert all(c[1] == 0.0 for c in bot.commands_since(zeros[0][0]))
+    return zeros[0][0] - t0
+
+
+def test_no_heartbeat_stops_the_robot_within_half_a_second(endpoint):
+    """The dead-man on its own: a producer that goes silent (dead, frozen, cut off) stops it."""
+    router = zenoh.open(transport.local_config(listen=endpoint, mode="router"))
+    bot = FakeTurtleBot(endpoint)
+    bot.thread.start()
+    session = zenoh.open(transport.local_config(connect=endpoint))
+    bridge = Bridge(session, Ros2Backend(), BridgeConfig(backend="ros2")).start()
+    user = zenoh.open(transport.local_config(connect=endpoint, mode="client"))
+    try:
+        time.sleep(1.0)
+        with Heartbeats(user, episode=0):
+            user.put(protocol.key_plan(), _plan(0.25, 0.0, steps=50))
+            time.sleep(0.6)
+            assert bot.commands_since(time.monotonic() - 0.2)[-1][1] == pytest.approx(0.25)
+        t_silent = time.monotonic()
+        time.sleep(0.8)
+        assert _first_zero_after(bot, t_silent) < 0.5
+        assert bridge.player.lapsed == 1
+    finally:
+        bridge.close()
+        for s in (user, session):
+            s.close()
+        bot.close()
+        router.close()
+
+
+@pytest.mark.parametrize("service", ["worldmodel", "policy"])
+def test_a_producer_vanishing_stops_the_robot_within_half_a_second(robot_net, service):
+    bot, bridge, user, obs = robot_net
+    token = transport.declare_alive(user, protocol.DEFAULT_ROBOT, service, "x")
+    time.sleep(0.3)
+    user.put(protocol.key_plan(), _plan(0.25, 0.0, steps=50))
+    time.sleep(0.5)
+    t_gone = time.monotonic()
+    token.undeclare()
+    time.sleep(0.8)
+    assert _first_zero_after(bot, t_gone) < 0.5

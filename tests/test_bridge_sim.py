@@ -9,6 +9,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+from conftest import Heartbeats
 
 from aifnav import protocol, transport
 from services.robot_bridge.service import Bridge, BridgeConfig
@@ -60,12 +61,14 @@ def _state(b, since=-1):
 
 
 def _run_plan(b, actions, episode=1, pid="p"):
+    """Publish a plan and vouch for it (the selector's heartbeat) until it has run."""
     plan = protocol.Plan(plan_id=pid, episode=episode, actions=np.asarray(actions), dt=0.2)
-    b.put(protocol.key_plan(), plan.encode())
-    deadline = time.monotonic() + 2 + 0.3 * len(actions)
-    time.sleep(0.3)
-    while _state(b).plan_active and time.monotonic() < deadline:
-        time.sleep(0.05)
+    with Heartbeats(b, episode):
+        b.put(protocol.key_plan(), plan.encode())
+        deadline = time.monotonic() + 2 + 0.3 * len(actions)
+        time.sleep(0.3)
+        while _state(b).plan_active and time.monotonic() < deadline:
+            time.sleep(0.05)
 
 
 def test_plan_moves_the_robot_as_unicycle_kinematics_say(sim_net):
@@ -148,13 +151,78 @@ def test_selector_liveliness_delete_aborts_the_plan(sim_net):
     _reset(b, FREE)
     token = transport.declare_alive(b, protocol.DEFAULT_ROBOT, "selector", "full")
     time.sleep(0.3)
-    b.put(protocol.key_plan(), protocol.Plan(plan_id="long", episode=1,
-                                             actions=np.tile([[0.1, 0.0]], (50, 1))).encode())
-    time.sleep(0.5)
-    assert _state(b).plan_active
-    token.undeclare()
-    time.sleep(0.5)
-    st = _state(b)
+    with Heartbeats(b, episode=1):
+        b.put(protocol.key_plan(), protocol.Plan(plan_id="long", episode=1,
+                                                 actions=np.tile([[0.1, 0.0]], (50, 1))).encode())
+        time.sleep(0.5)
+        assert _state(b).plan_active
+        token.undeclare()
+        time.sleep(0.5)
+        st = _state(b)
     assert not st.plan_active and st.last_cmd == (0.0, 0.0)
+
+
+def test_silent_producer_stops_the_plan_and_lockstep_resumes_exactly(sim_net):
+    """The dead-man: no heartbeat for the lease (0.3 s) and the plan stops. In real time it is
+    dropped; in lockstep time freezes and the plan goes on exactly when the heartbeat is back."""
+    bridge, b, obs, lockstep = sim_net
+    _reset(b, FREE)
+    steps = 40
+    plan = protocol.Plan(plan_id="silent", episode=1, actions=np.tile([[0.1, 0.2]], (steps, 1)))
+    if lockstep:  # the plan alone renews the lease once; time stops when it lapses
+        bridge.player.lease_s = 1e-3  # lapse at once, so the freeze is seen mid-plan
+        b.put(protocol.key_plan(), plan.encode())
+        time.sleep(0.5)
+        frozen = _state(b)
+        assert frozen.plan_active and frozen.step < steps and frozen.last_cmd == (0.0, 0.0)
+        time.sleep(0.3)
+        assert _state(b).step == frozen.step  # no heartbeat: time stays frozen
+        bridge.player.lease_s = 0.3
+        with Heartbeats(b, episode=1):
+            deadline = time.monotonic() + 10
+            while _state(b).plan_active and time.monotonic() < deadline:
+                time.sleep(0.05)
+        st = _state(b, since=0)
+        assert st.step == steps  # every plan step, none lost or doubled
+        want = unicycle(FREE, 0.1, 0.2, 0.2, steps)
+        assert st.pose.x == pytest.approx(want[0], abs=0.01)
+        assert st.pose.y == pytest.approx(want[1], abs=0.01)
+    else:
+        with Heartbeats(b, episode=1):
+            b.put(protocol.key_plan(), plan.encode())
+            time.sleep(0.6)
+            assert _state(b).plan_active
+        t_silent = time.monotonic()
+        while _state(b).plan_active:
+            assert time.monotonic() - t_silent < 0.5, "plan still active 0.5 s after silence"
+            time.sleep(0.02)
+        time.sleep(0.25)
+        st = _state(b)
+        assert st.last_cmd == (0.0, 0.0) and bridge.player.lapsed == 1
+
+
+def test_restarted_bridge_rejoins_the_episode_the_heartbeat_names(zenoh_pair):
+    a, b, _ = zenoh_pair
+    backend = SimBackend(start=FREE)
+    bridge = Bridge(a, backend, BridgeConfig(backend="sim", lockstep=True)).start()
+    got = []
+    b.declare_subscriber(protocol.key_obs(), lambda s: got.append(
+        protocol.decode(protocol.Observation, s.payload.to_bytes())))
+    try:
+        time.sleep(0.3)
+        with Heartbeats(b, episode=77):
+            deadline = time.monotonic() + 5
+            while not any(o.episode == 77 for o in got) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert bridge.episode == 77 and any(o.episode == 77 and o.step == 0 for o in got)
+            b.put(protocol.key_plan(), protocol.Plan(plan_id="p", episode=77,
+                                                     actions=[[0.1, 0.0]] * 3).encode())
+            deadline = time.monotonic() + 5
+            while _state(b).step < 3 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert _state(b).step == 3 and _state(b).episode == 77
+    finally:
+        bridge.close()
+        backend.close()
 
 

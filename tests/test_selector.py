@@ -81,7 +81,9 @@ def net(zenoh_pair):
                          lambda s: plans.append(protocol.decode(protocol.Plan,
                                                                 s.payload.to_bytes())))
     stand = StandIns(b)
+    bridge = transport.declare_alive(b, "tb4", "bridge", "stand-in")
     yield a, b, stand, plans
+    bridge.undeclare()
 
 
 def _report(b):
@@ -89,10 +91,11 @@ def _report(b):
                              protocol.PlanReport, 3.0)
 
 
-def _obs(b, step, episode=0):
+def _obs(b, step, episode=0, plan_id=""):
+    """An observation as the bridge sends it: ``plan_id`` is the plan it is playing."""
     b.put(protocol.key_obs(), protocol.Observation(
         episode=episode, step=step, stamp=0.0, image=_img(step), odom=protocol.Pose2D(
-            x=0, y=0, yaw=0), action=(0.1, 0.0)).encode())
+            x=0, y=0, yaw=0), action=(0.1, 0.0), plan_id=plan_id).encode())
 
 
 @pytest.mark.parametrize("mode, expect", [("full", None), ("only-extrinsic", C - 1),
@@ -120,10 +123,10 @@ def test_decision_picks_argmin_G_and_publishes_its_first_T_a_steps(net, mode, ex
         assert stand.efe_requests[0].candidates.shape == (C, T_F, 2)
         # the next decision waits until the plan's 32 steps have come back, and increments n
         for k in range(1, 32):
-            _obs(b, k)
+            _obs(b, k, plan_id=plans[0].plan_id)
         time.sleep(0.3)
         assert len(plans) == 1
-        _obs(b, 32)
+        _obs(b, 32, plan_id=plans[0].plan_id)
         rep = _wait(lambda: (r := _report(b)).n == 1 and r)
         assert rep.precision == pytest.approx(efe.precision(1)) and len(plans) == 2
     finally:
@@ -175,3 +178,99 @@ def test_episode_reset_clears_n_and_drops_old_observations(net):
         assert rep.n == 0 and rep.episode == 3 and plans[-1].episode == 3
     finally:
         sel.close()
+
+
+def test_plan_bookkeeping_counts_from_when_the_plan_starts_executing(net):
+    """A decision that takes a while (the robot meanwhile streams observations) must not end its
+    plan early in the books: losing the world model after the plan's nominal end (decision step
+    + T_a) but before its real end (start step + T_a) must still send the stop plan."""
+    a, b, stand, plans = net
+    stand.start_policy()
+    stand.start_worldmodel()
+    sel = Selector(a, SelectorConfig()).start()
+    try:
+        time.sleep(0.3)
+        b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
+        _obs(b, 0)
+        _wait(lambda: len(plans) == 1)
+        decided_at = 0
+        for k in range(1, 11):  # the plan reaches the robot 10 steps after the decision began
+            _obs(b, k)
+        pid = plans[0].plan_id
+        start = 10
+        for k in range(start + 1, decided_at + 32 + 4):  # past decided_at + 32, not start + 32
+            _obs(b, k, plan_id=pid)
+        time.sleep(0.3)
+        assert len(plans) == 1  # still running: no new decision
+        stand.stop_worldmodel()
+        _wait(lambda: len(plans) == 2)
+        assert plans[1].plan_id.startswith("stop") and not plans[1].actions.any()
+    finally:
+        sel.close()
+
+
+def test_heartbeat_vouches_only_while_the_producers_are_alive(net):
+    a, b, stand, plans = net
+    beats = []
+    b.declare_subscriber(protocol.key_heartbeat(), lambda s: beats.append(
+        (time.monotonic(), protocol.decode(protocol.Heartbeat, s.payload.to_bytes()))))
+    stand.start_policy()
+    stand.start_worldmodel()
+    sel = Selector(a, SelectorConfig()).start()
+    try:
+        time.sleep(0.6)
+        assert len(beats) >= 3
+        gaps = np.diff([t for t, _ in beats])
+        assert gaps.max() < 0.25
+        stand.stop_worldmodel()
+        time.sleep(0.3)
+        t_gone, n = time.monotonic(), len(beats)
+        time.sleep(0.5)
+        assert all(t < t_gone for t, _ in beats[n:]), "heartbeat went on without a world model"
+    finally:
+        sel.close()
+
+
+def test_no_plans_on_observations_of_a_bridge_that_is_gone(zenoh_pair):
+    a, b, _ = zenoh_pair
+    plans = []
+    b.declare_subscriber(protocol.key_plan(), lambda s: plans.append(
+        protocol.decode(protocol.Plan, s.payload.to_bytes())))
+    stand = StandIns(b)
+    stand.start_policy()
+    stand.start_worldmodel()
+    bridge = transport.declare_alive(b, "tb4", "bridge", "stand-in")
+    sel = Selector(a, SelectorConfig()).start()
+    try:
+        time.sleep(0.3)
+        b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
+        _obs(b, 0)
+        _wait(lambda: len(plans) == 1)
+        bridge.undeclare()  # the bridge dies; its last observation is all the selector has
+        _wait(lambda: "bridge service not alive" in _report(b).reason)
+        time.sleep(2.5)  # past start_s: the first plan never started, and still no new plan
+        assert [p for p in plans if not p.plan_id.startswith("stop")] == plans[:1]
+        bridge = transport.declare_alive(b, "tb4", "bridge", "stand-in")  # restarted
+        _obs(b, 0)
+        _wait(lambda: len([p for p in plans if not p.plan_id.startswith("stop")]) == 2)
+    finally:
+        sel.close()
+        bridge.undeclare()
+
+
+def test_a_restarted_selector_takes_the_goal_from_the_service_holding_it(net):
+    a, b, stand, plans = net
+    stand.start_policy()
+    stand.start_worldmodel()
+    held = protocol.Goal(image=_img(9), name="kept", stamp=123.0)
+    holder = b.declare_queryable(protocol.key_goal(), lambda q: q.reply(q.key_expr,
+                                                                        held.encode()))
+    sel = Selector(a, SelectorConfig()).start()  # no goal was ever published to this one
+    try:
+        time.sleep(0.3)
+        _obs(b, 0)
+        rep = _wait(lambda: (r := _report(b)).status == "ok" and r)
+        assert sel.goal.name == "kept" and rep.plan is not None and len(plans) == 1
+    finally:
+        sel.close()
+        holder.undeclare()

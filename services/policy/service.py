@@ -7,7 +7,9 @@ serving.
 Presence: the liveliness token ``aif/<robot>/alive/policy/<kind>``.
 
 Queries are queued by the zenoh callback and answered on the serving thread, so a slow model never
-blocks zenoh's own threads and CEM can itself query the world model while it answers.
+blocks zenoh's own threads and CEM can itself query the world model while it answers. At most
+``MAX_QUEUED`` wait; more are refused at once with ``reply_err`` naming the cap, so a flood of
+requests cannot delay the selector's next one by minutes.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from aifnav.models.policy.registry import POLICIES
 from aifnav.presets import PRESET_NAMES
 
 log = logging.getLogger(__name__)
+
+MAX_QUEUED = 8  # propose queries waiting (the selector sends one at a time)
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -71,8 +75,17 @@ def _respond(policy, query) -> None:
 
 def serve(session, robot: str, policy, stop: transport.StopFlag) -> None:
     """Answer propose queries on ``session`` until ``stop`` is set (callable from a thread)."""
-    pending: queue.Queue = queue.Queue()
-    queryable = session.declare_queryable(protocol.key_propose(robot), pending.put)
+    pending: queue.Queue = queue.Queue(maxsize=MAX_QUEUED)
+
+    def enqueue(query) -> None:
+        try:
+            pending.put_nowait(query)
+        except queue.Full:
+            query.reply_err(f"ProposeRequest: refused, {MAX_QUEUED} propose queries already "
+                            f"wait (cap {MAX_QUEUED})")
+            query.drop()
+
+    queryable = session.declare_queryable(protocol.key_propose(robot), enqueue)
     token = transport.declare_alive(session, robot, "policy", policy.kind)
     log.info("policy %s serving %s", policy.kind, protocol.key_propose(robot))
     try:

@@ -4,6 +4,10 @@ A plan is a list of (v, w) steps of ``dt`` seconds. The player answers one quest
 is due now? ``None`` means no plan step is due, and the bridge then commands zero velocity. That
 single rule is the watchdog: a plan that ends, is aborted (selector gone, new episode), is stale or
 never arrives all lead to ``None`` within one control tick.
+
+The dead-man is a lease on top of it: with ``lease_s`` set, a step is due only while the plan's
+producer renewed the lease (its heartbeat) less than ``lease_s`` ago; a lapsed lease drops the
+plan, so a producer that dies, freezes or is cut off stops the robot within ``lease_s`` + a tick.
 """
 
 from __future__ import annotations
@@ -33,14 +37,33 @@ class ActivePlan:
 class PlanPlayer:
     """Thread-safe holder of the plan being played."""
 
-    def __init__(self) -> None:
+    def __init__(self, lease_s: float | None = None) -> None:
         self._lock = threading.Lock()
         self._plan: ActivePlan | None = None
+        self.lease_s = lease_s
+        self._lease_until = float("-inf")
+        self.lapsed = 0  # plans dropped because the lease ran out
+
+    def renew(self, now: float) -> None:
+        """The producer is alive at clock ``now`` (a heartbeat): steps stay due until
+        ``now + lease_s``."""
+        with self._lock:
+            self._lease_until = now + (self.lease_s or 0.0)
+
+    def leased(self, now: float) -> bool:
+        with self._lock:
+            return self._leased(now)
+
+    def _leased(self, now: float) -> bool:
+        return self.lease_s is None or now <= self._lease_until
 
     def load(self, plan_id: str, actions: np.ndarray, dt: float, start: float) -> None:
+        """A new plan from step 0 at clock ``start``; a plan is itself a sign of life of its
+        producer, so it renews the lease too."""
         actions = np.asarray(actions, np.float32).reshape(-1, 2)
         with self._lock:
             self._plan = ActivePlan(plan_id, actions, float(dt), float(start))
+            self._lease_until = max(self._lease_until, float(start) + (self.lease_s or 0.0))
 
     def abort(self) -> str:
         """Drop the plan; returns the id that was dropped ('' if none)."""
@@ -54,6 +77,10 @@ class PlanPlayer:
         with self._lock:
             plan = self._plan
             if plan is None:
+                return None
+            if not self._leased(now):
+                self._plan = None
+                self.lapsed += 1
                 return None
             k = int(np.floor((now - plan.start) / plan.dt + 1e-9))
             if k < 0 or k >= len(plan.actions):

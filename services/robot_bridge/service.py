@@ -1,12 +1,20 @@
 """``aifnav serve bridge``: plans in, observations out, and a robot that stops by itself.
 
-Keys (DESIGN §3): subscribes ``plan`` and ``episode``; publishes ``obs`` once per model step;
-answers ``bridge/state`` and, in sim, ``bridge/reset``; holds ``alive/bridge/<backend>``; watches
-``alive/selector/*`` and drops the plan when the selector vanishes.
+Keys (DESIGN §3): subscribes ``plan``, ``episode`` and ``selector/heartbeat``; publishes ``obs``
+once per model step; answers ``bridge/state`` and, in sim, ``bridge/reset``; holds
+``alive/bridge/<backend>``; watches ``alive/**`` and drops the plan when the selector, the policy
+or the world model vanishes.
 
 Safety (DESIGN §4): the command sent is always "the plan step due now, else zero". Anything that
-goes wrong upstream (plan ends, malformed plan, selector gone, new episode) makes no step due, so
-the next control tick (≤ 1/control_hz s, default 50 ms) commands zero — well inside 0.5 s.
+goes wrong upstream (plan ends, malformed plan, a producer gone, new episode) makes no step due, so
+the next control tick (≤ 1/control_hz s, default 50 ms) commands zero — well inside 0.5 s. The
+dead-man: a step is due only while the selector's heartbeat (or a plan) came less than
+``lease_s`` (0.3 s) ago, so a selector, router or link that dies, freezes or is cut stops the robot
+within 0.35 s whatever else failed; in lockstep a lapsed lease freezes time instead (the robot is
+at zero either way) and the plan goes on when the heartbeat is back, so evaluation stays exact.
+
+Recovery: a bridge that has not been told an episode since it started adopts the one the
+selector's heartbeat names, so a restarted bridge rejoins the running episode by itself.
 """
 
 from __future__ import annotations
@@ -39,6 +47,7 @@ class BridgeConfig(BaseModel):
     dt: float = presets.DT
     control_hz: float = Field(default=20.0, ge=10.0)  # cmd_vel rate while a plan runs (ros2)
     zero_hold_s: float = 1.0  # keep sending zero this long after a plan ends, then go quiet
+    lease_s: float | None = presets.PLAN_LEASE_S  # the dead-man: heartbeat age that stops it
     encoding: str = "jpeg"
     jpeg_quality: int = 90
     # ros2 backend
@@ -59,10 +68,12 @@ class Bridge:
         self.session = session
         self.backend = backend
         self.cfg = cfg
-        self.player = PlanPlayer()
+        self.player = PlanPlayer(cfg.lease_s)
         self.stop = threading.Event()
         self.episode = 0
+        self.fresh = True  # no episode told since start: adopt the selector's (recovery)
         self.gate = EpisodeGate(0)
+        self.producers = protocol.Presence(PRODUCERS)
         self.step = 0
         self.last_cmd = (0.0, 0.0)
         self.last_frame: Frame | None = None
@@ -81,9 +92,10 @@ class Bridge:
             self.pub_obs,
             session.declare_subscriber(protocol.key_plan(r), self._on_plan),
             session.declare_subscriber(protocol.key_episode(r), self._on_episode),
+            session.declare_subscriber(protocol.key_heartbeat(r), self._on_heartbeat),
             session.declare_queryable(protocol.key_bridge_state(r), self._on_state),
             session.liveliness().declare_subscriber(
-                protocol.key_alive(r, "selector", "*"), self._on_selector_liveliness),
+                protocol.key_alive_any(r), self._on_liveliness, history=True),
         ]
         self.pub_cmd = None  # the robot's cmd_vel: streaming backends only
         if isinstance(backend, SteppedBackend):  # the bridge drives the clock and can teleport
@@ -156,6 +168,7 @@ class Bridge:
             self.player.abort()
             log.error("dropped malformed episode message (robot stopped): %s", exc)
             return
+        self.fresh = False
         if not self.gate.on_episode(ep.episode):
             return  # already in it (a reset for it arrived first)
         self.player.abort()
@@ -163,10 +176,35 @@ class Bridge:
             self.episode, self.step = ep.episode, 0
         log.info("episode %d", ep.episode)
 
-    def _on_selector_liveliness(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.DELETE:
+    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
+        try:
+            hb = protocol.decode(protocol.Heartbeat, transport.payload_bytes(sample))
+        except protocol.ProtocolError as exc:
+            log.error("dropped malformed heartbeat: %s", exc)
+            return
+        if hb.episode != self.episode:
+            if self.fresh and hb.episode not in self.gate.retired:
+                self._adopt(hb.episode)
+            return
+        self.player.renew(time.monotonic())
+
+    def _adopt(self, episode: int) -> None:
+        """A restarted bridge rejoins the episode the selector is in (no person in the loop)."""
+        self.fresh = False
+        self.player.abort()
+        self.gate.on_episode(episode)
+        with self._sim_lock:
+            self.episode, self.step = episode, 0
+            if isinstance(self.backend, SteppedBackend) and self.cfg.lockstep:
+                self._publish(self.backend.frame(), (0.0, 0.0))  # time is frozen: say where
+        log.warning("rejoined episode %d (the selector's heartbeat)", episode)
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        change = self.producers.update(str(sample.key_expr),
+                                       sample.kind == zenoh.SampleKind.PUT)
+        if change is not None and change[1]:
             dropped = self.player.abort()
-            log.warning("selector %s gone: robot stopped%s", sample.key_expr,
+            log.warning("%s gone: robot stopped%s", sample.key_expr,
                         f" (aborted plan {dropped})" if dropped else "")
 
     def _on_state(self, query: zenoh.Query) -> None:
@@ -207,6 +245,7 @@ class Bridge:
                 query.reply_err(f"BridgeResetRequest.pose: {exc}".encode())
                 return
             self.gate.on_episode(req.episode)
+            self.fresh = False
             self.episode, self.step = req.episode, 0
             obs = self._publish(frame, (0.0, 0.0))
         query.reply(query.key_expr, obs.encode())
@@ -259,6 +298,10 @@ class Bridge:
                     if not pid:
                         break
                     k, current = 0, pid
+                if not self.player.leased(time.monotonic()):
+                    self.last_cmd = (0.0, 0.0)
+                    self.stop.wait(0.01)  # the dead-man: time frozen, robot at zero
+                    continue
                 due = self.player.step_at(k)
                 if due is None:
                     self.player.abort()
@@ -307,6 +350,9 @@ class Bridge:
             next_t += self.cfg.dt
             self.stop.wait(max(0.0, next_t - time.monotonic()))
 
+
+# the services whose loss makes the running plan one nobody stands behind any more
+PRODUCERS = ("selector", "policy", "worldmodel")
 
 BACKENDS: dict[str, type] = {"sim": SimBackend, "ros2": Ros2Backend}
 

@@ -9,6 +9,14 @@ A decision is due when no plan is outstanding: the last plan's T_a steps have co
 observations (or, with ``--overlap K``, when K steps of it remain, so planning overlaps execution
 on a real robot). When a service it needs has no liveliness token, or times out, it publishes no
 plan, says why in the report, and tries again by itself.
+
+Plan bookkeeping counts from when a plan starts executing: the bridge stamps every observation with
+the id of the plan it is playing, and the first one carrying a new plan's id fixes its start step
+(a plan can start many steps after the decision that made it began). The selector vouches for its
+plans with a heartbeat on ``selector/heartbeat`` while the services its plans come from are
+alive (the bridge's dead-man, DESIGN §4); it plans only while a bridge is alive, on observations
+of that bridge. A restarted selector takes the episode from the observations and the goal from
+the world model, which holds it too (``goal`` queryable), so it rejoins with no person in the loop.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ import logging
 import threading
 import time
 import uuid
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
@@ -43,8 +52,38 @@ class SelectorConfig(BaseModel):
     propose_timeout: float = 20.0
     efe_timeout: float = 60.0
     stall_s: float = 5.0  # an outstanding plan with no new observation this long is lost
+    start_s: float = 2.0  # a plan not started this long after it was sent is lost
     retry_s: float = 0.5
+    heartbeat_s: float = presets.HEARTBEAT_S
     seed: int | None = None
+
+
+@dataclass
+class Outstanding:
+    """A plan sent to the bridge; ``start`` is the step its first action began at (None: not
+    seen executing yet), ``done`` set once an observation says it ended or was dropped."""
+
+    plan_id: str
+    length: int
+    sent_at: float
+    start: int | None = None
+    done: bool = False
+
+    def ends(self) -> int | None:
+        return None if self.start is None else self.start + self.length
+
+    def on_obs(self, obs: protocol.Observation) -> None:
+        if obs.plan_id == self.plan_id:
+            if self.start is None:
+                self.start = obs.step - 1  # obs t carries the action of step t-1 → t
+            if obs.step >= self.start + self.length:
+                self.done = True
+        elif self.start is not None:
+            self.done = True  # it was playing and is not any more: ended or aborted
+
+
+# services whose liveliness the selector needs to plan (and to vouch for its plans)
+NEEDED = ("policy", "worldmodel", "bridge")
 
 
 class Selector:
@@ -62,9 +101,10 @@ class Selector:
         self.episode = 0
         self.gate = EpisodeGate(0)
         self.n = 0
-        self.outstanding: tuple[str, int] | None = None  # (plan_id, step at which it ends)
-        self.plan_sent_at = 0.0
-        self.alive: dict[str, set[str]] = {"policy": set(), "worldmodel": set()}
+        self.outstanding: Outstanding | None = None
+        self.alive = protocol.Presence(NEEDED)
+        self.heartbeat_seq = 0
+        self._goal_asked = 0.0
         self.report = protocol.PlanReport(status="idle", reason="no observation yet",
                                           mode=cfg.mode)
         self.history: list[protocol.PlanReport] = []
@@ -73,9 +113,14 @@ class Selector:
             protocol.key_plan(r), congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE)
         self.pub_goal = session.declare_publisher(protocol.key_goal(r))
+        # the dead-man's heartbeat: latest only, ahead of bulk traffic, never queued behind it
+        self.pub_heartbeat = session.declare_publisher(
+            protocol.key_heartbeat(r), congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME, express=True)
         self._decls = [
             self.pub_plan,
             self.pub_goal,
+            self.pub_heartbeat,
             session.declare_subscriber(protocol.key_obs(r), self._on_obs),
             session.declare_subscriber(protocol.key_goal(r), self._on_goal),
             session.declare_subscriber(protocol.key_episode(r), self._on_episode),
@@ -86,9 +131,11 @@ class Selector:
             transport.declare_alive(session, r, "selector", cfg.mode),
         ]
         self.thread = threading.Thread(target=self._loop, name="selector", daemon=True)
+        self.beat = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
 
     def start(self) -> Selector:
         self.thread.start()
+        self.beat.start()
         log.info("selector up: robot=%s mode=%s", self.cfg.robot, self.cfg.mode)
         return self
 
@@ -96,6 +143,7 @@ class Selector:
         self.stop.set()
         self.wake.set()
         self.thread.join(timeout=5.0)
+        self.beat.join(timeout=1.0)
         for d in reversed(self._decls):
             d.undeclare()
 
@@ -117,6 +165,8 @@ class Selector:
                 self.obs.clear()  # the bridge was reset within the episode
             self.obs.append(obs)
             self.last_obs_time = time.monotonic()
+            if self.outstanding is not None:
+                self.outstanding.on_obs(obs)
         self.wake.set()
 
     def _on_goal(self, sample: zenoh.Sample) -> None:
@@ -153,20 +203,16 @@ class Selector:
         log.info("episode %d: n and plans cleared", episode)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        try:
-            _, service, kind = protocol.parse_alive(str(sample.key_expr))
-        except protocol.ProtocolError:
-            return
-        if service not in self.alive:
-            return
+        put = sample.kind == zenoh.SampleKind.PUT
         with self.lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive[service].add(kind)
-                goal = self.goal if service == "worldmodel" else None
-            else:
-                self.alive[service].discard(kind)
-                goal = None
-            gone = sample.kind == zenoh.SampleKind.DELETE and not self.alive[service]
+            change = self.alive.update(str(sample.key_expr), put)
+            if change is None:
+                return
+            service, gone = change
+            gone = gone and not put
+            goal = self.goal if put and service == "worldmodel" else None
+            if gone and service == "bridge":  # its observations are stale from now on
+                self.obs.clear()
         if goal is not None:  # a (re)started world model has no goal yet: hand it ours
             self.pub_goal.put(goal.encode())
         if gone:
@@ -178,14 +224,13 @@ class Selector:
         plan made with the lost service would have ended."""
         with self.lock:
             outstanding, episode = self.outstanding, self.episode
-            latest = self.obs[-1].step if self.obs else -1
             self.outstanding = None
-        if outstanding is not None and latest < outstanding[1]:  # still running
+        if outstanding is not None and not outstanding.done:  # sent, maybe not yet started
             stop = protocol.Plan(plan_id=f"stop-{uuid.uuid4().hex[:8]}", episode=episode,
                                  actions=np.zeros((1, 2), np.float32), dt=self.cfg.dt,
                                  stamp=time.time())
             self.pub_plan.put(stop.encode())
-            log.warning("robot stopped: %s (plan %s aborted)", why, outstanding[0])
+            log.warning("robot stopped: %s (plan %s aborted)", why, outstanding.plan_id)
         self._set_report(status="waiting", reason=why)
 
     def _on_report_query(self, query: zenoh.Query) -> None:
@@ -212,28 +257,66 @@ class Selector:
         with self.lock:
             if not self.obs:
                 return False
-            if self.outstanding is None:
+            out = self.outstanding
+            if out is None or out.done:
                 return True
-            _, end = self.outstanding
-            latest = self.obs[-1].step
-            if latest >= end - self.cfg.overlap:
+            end = out.ends()
+            now = time.monotonic()
+            if end is None:  # sent, not seen executing yet
+                if now - out.sent_at > self.cfg.start_s:
+                    log.warning("plan %s lost (not started %.1f s after it was sent): planning "
+                                "again", out.plan_id, now - out.sent_at)
+                    return True
+                return False
+            if self.obs[-1].step >= end - self.cfg.overlap:
                 return True
-            stalled = time.monotonic() - max(self.last_obs_time, self.plan_sent_at)
+            stalled = now - max(self.last_obs_time, out.sent_at)
             if stalled > self.cfg.stall_s:
                 log.warning("plan %s lost (no observation for %.1f s): planning again",
-                            self.outstanding[0], stalled)
+                            out.plan_id, stalled)
                 return True
             return False
 
     def _missing(self) -> str:
         with self.lock:
-            missing = [s for s, kinds in self.alive.items() if not kinds]
+            missing = self.alive.missing()
             goal = self.goal
         if missing:
             return " and ".join(f"{s} service not alive" for s in missing)
         if goal is None and self.cfg.mode != "only-epistemic":
-            return "no goal set (aifnav goal set ...)"
+            if self._recover_goal() is None:
+                return "no goal set (aifnav goal set ...)"
         return ""
+
+    def _recover_goal(self) -> protocol.Goal | None:
+        """A restarted selector asks the services holding the goal (the world model) for it."""
+        if time.monotonic() - self._goal_asked < 1.0:
+            return None
+        self._goal_asked = time.monotonic()
+        goal = transport.recover_goal(self.session, self.cfg.robot, timeout=0.5)
+        if goal is not None:
+            try:
+                goal.image.to_array("goal.image")
+            except protocol.ProtocolError as exc:
+                log.error("recovered goal refused: %s", exc)
+                return None
+            with self.lock:
+                if self.goal is None:
+                    self.goal = goal
+            log.info("goal recovered: %s", goal.name or "(unnamed)")
+        return goal
+
+    def _heartbeat_loop(self) -> None:
+        """Vouch for the plans while the services they come from are alive (the dead-man)."""
+        while not self.stop.wait(self.cfg.heartbeat_s):
+            with self.lock:
+                healthy = self.alive["policy"] and self.alive["worldmodel"]
+                out = self.outstanding
+                hb = protocol.Heartbeat(episode=self.episode, seq=self.heartbeat_seq,
+                                        plan_id=out.plan_id if out else "", stamp=time.time())
+                self.heartbeat_seq += 1
+            if healthy:
+                self.pub_heartbeat.put(hb.encode())
 
     def _loop(self) -> None:
         while not self.stop.is_set():
@@ -254,6 +337,12 @@ class Selector:
             except (TimeoutError, transport.RemoteError, protocol.ProtocolError) as exc:
                 log.warning("no plan: %s", exc)
                 self._set_report(status="error", reason=str(exc))
+                self.stop.wait(self.cfg.retry_s)
+                self.wake.set()
+            except Exception as exc:  # noqa: BLE001 - the loop must outlive any one decision
+                log.exception("decision failed")
+                self._set_report(status="error", reason=f"decision failed: "
+                                                        f"{type(exc).__name__}: {exc}")
                 self.stop.wait(self.cfg.retry_s)
                 self.wake.set()
 
@@ -292,9 +381,10 @@ class Selector:
         with self.lock:
             if self.episode != episode:  # an episode reset arrived mid-decision
                 raise protocol.ProtocolError("episode changed during the decision; discarded")
+            if not self.obs or not self.alive["bridge"]:  # the bridge went while we decided
+                raise protocol.ProtocolError("bridge gone during the decision; discarded")
             self.pub_plan.put(plan.encode())
-            self.outstanding = (plan.plan_id, cur.step + len(actions))
-            self.plan_sent_at = time.monotonic()
+            self.outstanding = Outstanding(plan.plan_id, len(actions), time.monotonic())
             self.n = n + 1
         t3 = time.perf_counter()
         self._set_report(

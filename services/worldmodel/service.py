@@ -7,7 +7,12 @@ extrinsic terms of each candidate and ``infer_ms``.
 
 Zenoh callbacks only enqueue; one worker thread owns the model, so observations are folded in
 order and an EFE query that asks for a belief at step ``min_belief_step`` waits (without blocking
-anything) until that observation has been folded in.
+anything) until that observation has been folded in. At most ``MAX_PENDING`` EFE queries wait per
+robot; more are refused at once with ``reply_err`` naming the cap. The worker survives any
+exception: it is logged and answered as ``reply_err`` to the query it came from.
+
+It holds the goal message too and answers it on ``goal`` (beside the selector), and asks for it
+when it starts, so a restart of either one loses no goal.
 """
 
 from __future__ import annotations
@@ -36,7 +41,11 @@ class RobotState:
     gate: EpisodeGate = field(default_factory=EpisodeGate)  # current None: just started
     goal_feature: object = None  # (D,) tensor
     goal_name: str = ""
-    pending: list = field(default_factory=list)  # (deadline, query, request)
+    goal: object = None  # the protocol.Goal it came from (answered on ``goal``)
+    pending: list = field(default_factory=list)  # (deadline, query, request, goal image)
+
+
+MAX_PENDING = 32  # EFE queries waiting per robot (the selector has one, CEM one at a time)
 
 
 class WorldModelService:
@@ -46,6 +55,8 @@ class WorldModelService:
         self.kind = kind
         self.robots = {r: RobotState(belief=engine.initial()) for r in robots}
         self.inbox: queue.Queue = queue.Queue()
+        self._load_lock = threading.Lock()
+        self._efe_load = dict.fromkeys(robots, 0)  # EFE queries queued or pending, per robot
         self.stop = threading.Event()
         self._decls = []
         for r in robots:
@@ -54,11 +65,16 @@ class WorldModelService:
                 session.declare_subscriber(protocol.key_goal(r), self._enqueue("goal", r)),
                 session.declare_subscriber(protocol.key_episode(r), self._enqueue("episode", r)),
                 session.declare_queryable(protocol.key_efe(r), self._enqueue("efe", r)),
+                session.declare_queryable(protocol.key_goal(r), self._goal_query(r)),
                 transport.declare_alive(session, r, "worldmodel", kind),
             ]
         self.thread = threading.Thread(target=self._work, name="worldmodel", daemon=True)
 
     def start(self) -> WorldModelService:
+        for r in self.robots:  # a restarted world model takes the goal from who holds it
+            goal = transport.recover_goal(self.session, r, timeout=0.5)
+            if goal is not None:
+                self.inbox.put(("goal", r, goal))
         self.thread.start()
         log.info("world model %s up for robots %s on %s", self.kind, list(self.robots),
                  self.engine.device)
@@ -73,8 +89,29 @@ class WorldModelService:
 
     def _enqueue(self, what: str, robot: str):
         def put(item) -> None:
+            if what == "efe":
+                with self._load_lock:
+                    load = self._efe_load[robot]
+                    if load >= MAX_PENDING:
+                        item.reply_err(f"EfeRequest: refused, {load} EFE queries already wait "
+                                       f"for robot {robot} (cap {MAX_PENDING})".encode())
+                        return
+                    self._efe_load[robot] = load + 1
             self.inbox.put((what, robot, item))
         return put
+
+    def _goal_query(self, robot: str):
+        def answer(query: zenoh.Query) -> None:
+            goal = self.robots[robot].goal
+            if goal is None:
+                query.reply_err(b"no goal set")
+            else:
+                query.reply(query.key_expr, goal.encode())
+        return answer
+
+    def _done_efe(self, robot: str) -> None:
+        with self._load_lock:
+            self._efe_load[robot] -= 1
 
     # ------------------------------------------------------------------ worker
 
@@ -90,10 +127,28 @@ class WorldModelService:
                 what, robot, obj = item
                 try:
                     getattr(self, f"_on_{what}")(self.robots[robot], obj)
-                except Exception:  # noqa: BLE001 - one bad message must not kill the service
+                except Exception as exc:  # noqa: BLE001 - one bad message must not kill it
                     log.exception("failed to handle %s for %s", what, robot)
-            for state in self.robots.values():
-                self._serve_pending(state)
+                    if what == "efe":
+                        self._fail(robot, obj, exc)
+            for robot, state in self.robots.items():
+                try:
+                    self._serve_pending(robot, state)
+                except Exception:  # noqa: BLE001 - _serve_pending answers each query itself
+                    log.exception("serving pending EFE queries failed")
+
+    def _fail(self, robot: str, query, exc: Exception) -> None:
+        """Answer ``query`` with the exception that befell it (it must not simply time out)."""
+        self._refuse(robot, query, f"EfeRequest: world model failed: {type(exc).__name__}: "
+                                   f"{str(exc)[:300]}")
+
+    def _refuse(self, robot: str, query, why: str) -> None:
+        try:
+            query.reply_err(why.encode())
+        except Exception:  # noqa: BLE001 - the query may be gone already
+            log.exception("could not answer an EFE query")
+        finally:
+            self._done_efe(robot)
 
     def _on_obs(self, state: RobotState, sample: zenoh.Sample) -> None:
         try:
@@ -113,14 +168,16 @@ class WorldModelService:
         state.belief = self.engine.observe(state.belief, obs.action, image)
         state.step = obs.step
 
-    def _on_goal(self, state: RobotState, sample: zenoh.Sample) -> None:
+    def _on_goal(self, state: RobotState, sample) -> None:
         try:
-            goal = protocol.decode(protocol.Goal, transport.payload_bytes(sample))
+            goal = (sample if isinstance(sample, protocol.Goal)
+                    else protocol.decode(protocol.Goal, transport.payload_bytes(sample)))
             image = goal.image.to_array("goal.image")
         except protocol.ProtocolError as exc:
             log.error("dropped malformed goal: %s", exc)
             return
         state.goal_feature, state.goal_name = self.engine.feature(image), goal.name
+        state.goal = goal
         log.info("goal set: %s", goal.name or "(unnamed)")
 
     def _on_episode(self, state: RobotState, sample: zenoh.Sample) -> None:
@@ -133,18 +190,19 @@ class WorldModelService:
             state.belief, state.step = self.engine.initial(), -1
 
     def _on_efe(self, state: RobotState, query: zenoh.Query) -> None:
+        robot = next(r for r, s in self.robots.items() if s is state)
         try:
             req = protocol.decode(protocol.EfeRequest, transport.payload_bytes(query))
             goal = None if req.goal is None else req.goal.to_array("goal.image")
         except protocol.ProtocolError as exc:
-            query.reply_err(str(exc).encode())
+            self._refuse(robot, query, str(exc))
             return
         if goal is None and state.goal_feature is None:
-            query.reply_err(b"EfeRequest.goal: none given and no goal set on this robot")
+            self._refuse(robot, query, "EfeRequest.goal: none given and no goal set on this robot")
             return
         state.pending.append((time.monotonic() + 30.0, query, req, goal))
 
-    def _serve_pending(self, state: RobotState) -> None:
+    def _serve_pending(self, robot: str, state: RobotState) -> None:
         """Answer the queries whose belief is ready.
 
         A query waits until the belief holds its episode's observation ``min_belief_step``; the
@@ -160,23 +218,24 @@ class WorldModelService:
                 if time.monotonic() < deadline:
                     keep.append((deadline, query, req, goal))
                 else:
-                    query.reply_err(f"EfeRequest.min_belief_step: step {req.min_belief_step} of "
-                                    f"episode {req.episode} never reached (belief at step "
-                                    f"{state.step} of episode {state.gate.current})".encode())
+                    self._refuse(robot, query, f"EfeRequest.min_belief_step: step "
+                                 f"{req.min_belief_step} of episode {req.episode} never reached "
+                                 f"(belief at step {state.step} of episode {state.gate.current})")
                 continue
             t0 = time.perf_counter()
             try:
                 goal_feature = state.goal_feature if goal is None else self.engine.feature(goal)
                 epistemic, extrinsic = self.engine.efe(state.belief, req.candidates,
                                                        goal_feature, req.M, req.N, req.seed)
-            except (ValueError, RuntimeError) as exc:  # e.g. a T_F the model cannot take
+                reply = protocol.EfeReply(epistemic=epistemic, extrinsic=extrinsic,
+                                          world_model=self.kind, belief_step=state.step,
+                                          infer_ms=(time.perf_counter() - t0) * 1e3)
+                query.reply(query.key_expr, reply.encode())
+            except Exception as exc:  # noqa: BLE001 - e.g. a T_F the model cannot take
                 log.exception("EFE failed")
-                query.reply_err(f"EfeRequest: {exc}".encode())
+                self._fail(robot, query, exc)
                 continue
-            reply = protocol.EfeReply(epistemic=epistemic, extrinsic=extrinsic,
-                                      world_model=self.kind, belief_step=state.step,
-                                      infer_ms=(time.perf_counter() - t0) * 1e3)
-            query.reply(query.key_expr, reply.encode())
+            self._done_efe(robot)
             log.debug("EFE of %d candidates × %d × %d in %.0f ms", len(req.candidates), req.M,
                       req.N, reply.infer_ms)
         state.pending = keep
