@@ -122,8 +122,9 @@ class Bridge:
         if isinstance(self.backend, SteppedBackend):  # its time is ours: publish step 0 now
             with self._sim_lock:
                 self._publish(self.backend.frame(), (0.0, 0.0))
-        self._threads = [threading.Thread(target=loop, name=loop.__name__.strip("_"),
-                                          daemon=True) for loop in self._loops]
+        self._threads = [threading.Thread(target=self._guarded, args=(loop,),
+                                          name=loop.__name__.strip("_"), daemon=True)
+                         for loop in self._loops]
         for t in self._threads:
             t.start()
         log.info("bridge up: robot=%s backend=%s lockstep=%s", self.cfg.robot,
@@ -244,6 +245,11 @@ class Bridge:
             except (ValueError, KeyError) as exc:
                 query.reply_err(f"BridgeResetRequest.pose: {exc}".encode())
                 return
+            except Exception as exc:  # noqa: BLE001 - answer, never leave the caller waiting
+                log.exception("reset failed")
+                query.reply_err(f"BridgeResetRequest: reset failed: {type(exc).__name__}: "
+                                f"{exc}".encode())
+                return
             self.gate.on_episode(req.episode)
             self.fresh = False
             self.episode, self.step = req.episode, 0
@@ -284,6 +290,19 @@ class Bridge:
             self._publish(frame, cmd)
 
     # ------------------------------------------------------------------ loops
+
+    def _guarded(self, loop) -> None:
+        """Run ``loop`` until stop; an exception is logged, the plan dropped (robot at zero) and
+        the loop started again, so no failure leaves the robot without its watchdog."""
+        while not self.stop.is_set():
+            try:
+                loop()
+            except Exception:  # noqa: BLE001 - the control loop must outlive any one failure
+                if self.stop.is_set():
+                    return
+                self.player.abort()
+                log.exception("%s failed (robot stopped); restarting it", loop.__name__)
+                self.stop.wait(0.05)
 
     def _lockstep_loop(self) -> None:
         """Sim time moves only while a plan runs, one model step per plan step, as fast as the

@@ -124,18 +124,21 @@ class WorldModelService:
             if item is None:
                 break
             if item:
-                what, robot, obj = item
-                try:
-                    getattr(self, f"_on_{what}")(self.robots[robot], obj)
-                except Exception as exc:  # noqa: BLE001 - one bad message must not kill it
-                    log.exception("failed to handle %s for %s", what, robot)
-                    if what == "efe":
-                        self._fail(robot, obj, exc)
+                self._handle(*item)
+            item = None  # not holding on to a query: that would keep its caller's get open
             for robot, state in self.robots.items():
                 try:
                     self._serve_pending(robot, state)
                 except Exception:  # noqa: BLE001 - _serve_pending answers each query itself
                     log.exception("serving pending EFE queries failed")
+
+    def _handle(self, what: str, robot: str, obj) -> None:
+        try:
+            getattr(self, f"_on_{what}")(self.robots[robot], obj)
+        except Exception as exc:  # noqa: BLE001 - one bad message must not kill the service
+            log.exception("failed to handle %s for %s", what, robot)
+            if what == "efe":
+                self._fail(robot, obj, exc)
 
     def _fail(self, robot: str, query, exc: Exception) -> None:
         """Answer ``query`` with the exception that befell it (it must not simply time out)."""
@@ -145,6 +148,7 @@ class WorldModelService:
     def _refuse(self, robot: str, query, why: str) -> None:
         try:
             query.reply_err(why.encode())
+            query.drop()
         except Exception:  # noqa: BLE001 - the query may be gone already
             log.exception("could not answer an EFE query")
         finally:
@@ -231,6 +235,9 @@ class WorldModelService:
                                           world_model=self.kind, belief_step=state.step,
                                           infer_ms=(time.perf_counter() - t0) * 1e3)
                 query.reply(query.key_expr, reply.encode())
+                # finalize now: a reference left in a traceback or a loop variable would hold the
+                # caller's get open until its timeout
+                query.drop()
             except Exception as exc:  # noqa: BLE001 - e.g. a T_F the model cannot take
                 log.exception("EFE failed")
                 self._fail(robot, query, exc)
