@@ -176,7 +176,10 @@ def _array_in(value: Any) -> np.ndarray:
         except Exception as exc:  # noqa: BLE001 - any malformed triple is one kind of error
             raise ValueError(f"malformed array {str(value)[:80]}: {exc}") from exc
     if isinstance(value, (list, tuple)):
-        return np.asarray(value, dtype=np.float32)
+        try:
+            return np.asarray(value, dtype=np.float32)
+        except (TypeError, ValueError) as exc:  # ragged, or not numbers
+            raise ValueError(f"expected a numeric array, got {str(value)[:80]}: {exc}") from exc
     raise ValueError(f"expected an array, got {type(value).__name__} {str(value)[:80]}")
 
 
@@ -561,8 +564,8 @@ def decode(cls: type[M], payload: bytes | bytearray | memoryview | None) -> M:
         raise ProtocolError(
             f"{cls.__name__}.{loc}: {msg}; got {_describe(first.get('input'))}"
         ) from exc
-    except ValueError as exc:
-        raise ProtocolError(f"{cls.__name__}: {exc}") from exc
+    except (ValueError, TypeError, OverflowError, MemoryError) as exc:
+        raise ProtocolError(f"{cls.__name__}: {type(exc).__name__}: {exc}") from exc
 
 
 def encode(msg: BaseModel) -> bytes:

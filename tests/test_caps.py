@@ -136,6 +136,12 @@ def test_efe_request_caps_T_F_M_N_and_the_rollout_budget():
     _decode(protocol.EfeRequest, M=5, N=5, candidates=_nd(np.zeros((8, 64, 2), np.float32)))
 
 
+def test_a_list_of_maps_where_an_array_belongs_is_a_protocol_error():
+    """Found by the long fuzz run: it raised TypeError, which no service caught."""
+    text = _err(lambda: _decode(protocol.EfeRequest, candidates=[{"a": 1}, {"b": 2}]))
+    assert "EfeRequest.candidates" in text and "numeric array" in text
+
+
 def test_payload_over_the_cap_is_refused_before_unpacking():
     assert "exceeds the cap" in _err(lambda: protocol.decode(
         protocol.Plan, b"\x00" * (protocol.MAX_PAYLOAD_BYTES + 1)))
