@@ -18,6 +18,7 @@ import sys
 COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("demo",): ("aifnav.demo", "run one navigation episode with every service as a process"),
     ("router",): ("aifnav.router", "run a zenoh router in Python (no zenohd needed)"),
+    ("certs",): ("aifnav.certs", "make a development CA and a certificate per host/service"),
     ("sim", "snapshot"): ("aifnav.sim.commands", "render the camera view at a pattern or pose"),
     ("sim", "map"): ("aifnav.sim.commands", "draw the top-down map with the nine patterns"),
     ("collect",): ("aifnav.data.collect", "record roaming tele-operation in the simulated room"),

@@ -129,14 +129,87 @@ def local_config(
     )
 
 
+class ConnectError(SystemExit):
+    """A session that could not open; the text says which endpoint, which certificate, what to
+    check (a SystemExit, so a command ends with that text rather than a traceback)."""
+
+
+def _json(conf: zenoh.Config, key: str):
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:  # noqa: BLE001 - absent keys read as None
+        return None
+
+
+def tls_files(conf: zenoh.Config) -> dict[str, str] | None:
+    """The TLS files a config uses on its side (router: listen, else connect); None if no TLS
+    endpoint is configured."""
+    mode = _json(conf, "mode") or "peer"
+    listen = _json(conf, "listen/endpoints") or []
+    connect = _json(conf, "connect/endpoints") or []
+    if isinstance(listen, dict):
+        listen = listen.get(mode, [])
+    if isinstance(connect, dict):
+        connect = connect.get(mode, [])
+    side = "listen" if mode == "router" else "connect"
+    eps = listen if side == "listen" else connect
+    if not any(str(e).startswith(("tls/", "quic/")) for e in eps):
+        return None
+    tls = _json(conf, "transport/link/tls") or {}
+    files = {"ca": tls.get("root_ca_certificate")}
+    if tls.get("enable_mtls") or side == "listen":
+        files |= {"cert": tls.get(f"{side}_certificate"), "key": tls.get(f"{side}_private_key")}
+    files["endpoints"] = ", ".join(map(str, eps))
+    return files
+
+
+def check_tls(conf: zenoh.Config) -> str:
+    """Refuse a TLS config whose files are missing, unreadable, expired or not from its CA,
+    before zenoh gets to fail obscurely; → a line describing the certificate ('' if no TLS)."""
+    from aifnav import certs  # cryptography loads only where TLS is configured
+
+    files = tls_files(conf)
+    if files is None:
+        return ""
+    missing = [k for k in ("ca", "cert", "key") if k in files and not files[k]]
+    if missing:
+        raise ConnectError(f"TLS endpoint {files['endpoints']} but transport/link/tls names no "
+                           f"{' / '.join(missing)} file")
+    if "cert" not in files:
+        return f"CA {files['ca']}"
+    try:
+        info = certs.check(files["ca"], files["cert"], files["key"])
+    except ValueError as exc:
+        raise ConnectError(f"TLS on {files['endpoints']}: {exc}") from exc
+    return f"certificate {files['cert']} (CN={info.cn}), CA {files['ca']}"
+
+
 @contextmanager
 def open_session(conf: zenoh.Config) -> Iterator[zenoh.Session]:
-    """A zenoh session that is always closed, so processes exit promptly."""
-    session = zenoh.open(conf)
+    """A zenoh session that is always closed, so processes exit promptly.
+
+    TLS files are checked first; a session that cannot open says which endpoint, which
+    certificate and what to check."""
+    session = open_checked(conf)
     try:
         yield session
     finally:
         session.close()
+
+
+def open_checked(conf: zenoh.Config) -> zenoh.Session:
+    who = check_tls(conf)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        mode = _json(conf, "mode") or "peer"
+        eps = _json(conf, "connect/endpoints") or _json(conf, "listen/endpoints")
+        hint = ""
+        if who:
+            hint = (f" with {who}. Check: the router is up and listens there; its certificate "
+                    f"names the host you connect to; both certificates come from the same CA; "
+                    f"your CN is one the router's ACL names (deploy/tls-router.json5)")
+        raise ConnectError(f"zenoh session ({mode}) could not open on {eps}{hint}: {exc}") from exc
 
 
 def declare_alive(session: zenoh.Session, robot: str, service: str, kind: str):
@@ -223,6 +296,9 @@ def run_router(conf: zenoh.Config, stop: StopFlag) -> None:
     """A zenoh router in this Python process (no zenohd binary needed)."""
     conf.insert_json5("mode", '"router"')
     with open_session(conf) as session:
-        log.info("zenoh router %s up", session.info.zid())
+        log.info("zenoh router %s up on %s%s", session.info.zid(),
+                 _json(conf, "listen/endpoints"),
+                 " with access control" if (_json(conf, "access_control") or {}).get("enabled")
+                 else "")
         stop.wait()
     log.info("router stopped")

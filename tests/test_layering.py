@@ -16,7 +16,8 @@ ROOT = Path(__file__).resolve().parent.parent
 # Lowest first: a module may import its own layer and the layers before it, never one after it.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("base", ("aifnav", "aifnav.presets", "aifnav.protocol", "aifnav.atomic", "aifnav.episodes")),
-    ("wire", ("aifnav.transport", "aifnav.stack", "aifnav.router")),
+    ("wire", ("aifnav.certs", "aifnav.sdnotify", "aifnav.transport", "aifnav.stack",
+              "aifnav.router")),
     ("sim", ("aifnav.sim",)),
     ("data", ("aifnav.data", "aifnav.ros_msgs")),
     ("models", ("aifnav.models",)),

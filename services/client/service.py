@@ -110,5 +110,5 @@ class Client:
 
 
 def open_client(args) -> tuple[zenoh.Session, Client]:
-    session = zenoh.open(transport.config_from_args(args))
+    session = transport.open_checked(transport.config_from_args(args))
     return session, Client(session, args.robot)

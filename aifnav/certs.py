@@ -1,0 +1,268 @@
+"""``aifnav certs --out DIR``: a development CA and one certificate per host or service.
+
+The common names (CN) are the ones ``deploy/tls-router.json5``'s ACL names, so the ACL can say
+who may write and read each key (obs from the bridge, plans from the selector, ``cmd_vel`` from
+the robot side, goal and episode from operators). Layout, as the deploy configs expect it under
+``/etc/aifnav/tls``::
+
+    DIR/ca.pem  DIR/ca.key           the CA (keep ca.key off the robots: it signs new hosts)
+    DIR/<cn>/cert.pem  DIR/<cn>/key.pem
+
+ECDSA P-256 keys (what rustls, zenoh's TLS, verifies fastest), SHA-256, one year by default. This
+is development tooling: a production fleet uses its own PKI with the same CNs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import ipaddress
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+ROUTER = "aifnav-router"
+# CN → what it is; the ACL in deploy/tls-router.json5 names each of these (but the router's own)
+CERTS: dict[str, str] = {
+    ROUTER: "the router (server certificate; clients check its name)",
+    "aifnav-bridge": "robot bridge: writes obs and cmd_vel, reads plans",
+    "aifnav-selector": "selector: writes plans and its heartbeat",
+    "aifnav-worldmodel": "world model: reads obs, answers EFE",
+    "aifnav-policy": "policy: answers propose (CEM asks EFE)",
+    "aifnav-operator": "people and eval: goal, episode, plan reports, bridge state/reset",
+    "turtlebot4": "the robot's zenoh-bridge-ros2dds: camera, odom, hazards in; cmd_vel out",
+}
+ROUTER_NAMES = ("aifnav-router", "aifnav-router.local", "localhost")
+
+
+def _name(cn: str) -> x509.Name:
+    return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "aifnav dev"),
+                      x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+
+def _write_key(path: Path, key) -> None:
+    path.write_bytes(key.private_bytes(serialization.Encoding.PEM,
+                                       serialization.PrivateFormat.PKCS8,
+                                       serialization.NoEncryption()))
+    os.chmod(path, 0o600)
+
+
+def make_ca(out: Path, days: int = 365, cn: str = "aifnav dev CA"):
+    """A self-signed CA in ``out`` (ca.pem, ca.key) → (certificate, key)."""
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(_name(cn)).issuer_name(_name(cn))
+            .public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                         content_commitment=False, key_encipherment=False,
+                                         data_encipherment=False, key_agreement=False,
+                                         encipher_only=False, decipher_only=False), critical=True)
+            .sign(key, hashes.SHA256()))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ca.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    _write_key(out / "ca.key", key)
+    return cert, key
+
+
+def make_cert(out: Path, ca_cert, ca_key, cn: str, days: int = 365,
+              hosts: tuple[str, ...] = ()) -> Path:
+    """``out/<cn>/{cert,key}.pem`` signed by the CA; ``hosts``: DNS names / IPs it serves as."""
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.timezone.utc)
+    sans: list[x509.GeneralName] = [x509.DNSName(cn)]
+    for h in hosts:
+        try:
+            sans.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            sans.append(x509.DNSName(h))
+    cert = (x509.CertificateBuilder().subject_name(_name(cn)).issuer_name(ca_cert.subject)
+            .public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
+                                                  ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    d = out / cn
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "cert.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    _write_key(d / "key.pem", key)
+    return d
+
+
+def make_all(out: Path, days: int = 365, router_hosts: tuple[str, ...] = (),
+             names: tuple[str, ...] = ()) -> list[str]:
+    """The CA and a certificate for every CN of :data:`CERTS` (and ``names``)."""
+    ca_cert, ca_key = make_ca(out, days)
+    made = []
+    for cn in (*CERTS, *names):
+        hosts = (*ROUTER_NAMES, "127.0.0.1", *router_hosts) if cn == ROUTER else ()
+        make_cert(out, ca_cert, ca_key, cn, days, hosts)
+        made.append(cn)
+    return made
+
+
+@dataclass
+class CertInfo:
+    path: str
+    cn: str
+    not_after: datetime.datetime
+    issuer: str
+
+
+def describe(cert_path: str | Path) -> CertInfo:
+    cert = x509.load_pem_x509_certificate(Path(cert_path).read_bytes())
+    cns = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return CertInfo(str(cert_path), cns[0].value if cns else "", cert.not_valid_after_utc,
+                    cert.issuer.rfc4514_string())
+
+
+def check(ca_path: str | Path, cert_path: str | Path, key_path: str | Path) -> CertInfo:
+    """Raise ValueError naming the file and what is wrong: missing, unreadable, expired, not
+    signed by the CA, or not the key of the certificate."""
+    for what, p in (("CA certificate", ca_path), ("certificate", cert_path), ("key", key_path)):
+        if not Path(p).is_file():
+            raise ValueError(f"{what} {p} does not exist (make them with `aifnav certs --out "
+                             f"DIR`, then point the config at DIR)")
+    try:
+        ca = x509.load_pem_x509_certificate(Path(ca_path).read_bytes())
+        cert = x509.load_pem_x509_certificate(Path(cert_path).read_bytes())
+        key = serialization.load_pem_private_key(Path(key_path).read_bytes(), password=None)
+    except ValueError as exc:
+        raise ValueError(f"cannot read {ca_path} / {cert_path} / {key_path} as PEM: {exc}") from exc
+    info = describe(cert_path)
+    now = datetime.datetime.now(datetime.timezone.utc)
+    if not (cert.not_valid_before_utc <= now <= cert.not_valid_after_utc):
+        raise ValueError(f"certificate {cert_path} (CN={info.cn}) is not valid now: "
+                         f"{cert.not_valid_before_utc} .. {cert.not_valid_after_utc}")
+    try:
+        cert.verify_directly_issued_by(ca)
+    except (ValueError, TypeError, InvalidSignature) as exc:
+        raise ValueError(f"certificate {cert_path} (CN={info.cn}, issuer {info.issuer}) is not "
+                         f"signed by the CA {ca_path}: {exc or type(exc).__name__}") from exc
+    if key.public_key().public_numbers() != cert.public_key().public_numbers():
+        raise ValueError(f"key {key_path} is not the key of certificate {cert_path}")
+    return info
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="directory for ca.pem and <cn>/*.pem")
+    parser.add_argument("--days", type=int, default=365)
+    parser.add_argument("--router-host", action="append", default=[], metavar="NAME|IP",
+                        help="another name or address clients reach the router by (repeatable)")
+    parser.add_argument("--name", action="append", default=[], metavar="CN",
+                        help="an extra certificate (e.g. a second operator; add it to the ACL)")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing CA")
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if (out / "ca.pem").exists() and not args.force:
+        raise SystemExit(f"{out / 'ca.pem'} exists: a new CA would invalidate every certificate "
+                         f"it signed (--force to replace it)")
+    for cn in make_all(out, args.days, tuple(args.router_host), tuple(args.name)):
+        print(f"{out / cn}/cert.pem  CN={cn}  {CERTS.get(cn, '(extra)')}")
+    print(f"{out / 'ca.pem'}  the CA; keep {out / 'ca.key'} off the robots")
+    return 0
+
+
+# ------------------------------------------------------------------ the router's ACL
+
+ROLES = ("bridge", "selector", "worldmodel", "policy", "operator", "robot")
+ROLE_CN = {"bridge": "aifnav-bridge", "selector": "aifnav-selector",
+           "worldmodel": "aifnav-worldmodel", "policy": "aifnav-policy",
+           "operator": "aifnav-operator", "robot": "turtlebot4"}
+
+_ROS_IN = ["oakd/**", "odom", "hazard_detection", "*/oakd/**", "*/odom", "*/hazard_detection"]
+# key group → (key expressions, writers, readers) for publications
+PUBLISH: dict[str, tuple[list[str], tuple[str, ...], tuple[str, ...]]] = {
+    "obs": (["aif/*/obs"], ("bridge",), ("selector", "worldmodel", "operator")),
+    "plan": (["aif/*/plan"], ("selector",), ("bridge", "operator")),
+    "heartbeat": (["aif/*/selector/heartbeat"], ("selector",), ("bridge",)),
+    "goal": (["aif/*/goal"], ("operator", "selector"), ("selector", "worldmodel")),
+    "episode": (["aif/*/episode"], ("operator",), ("bridge", "selector", "worldmodel")),
+    "cmd_vel": (["cmd_vel", "*/cmd_vel"], ("bridge",), ("robot",)),
+    "robot_topics": (_ROS_IN, ("robot",), ("bridge",)),
+}
+# key group → (key expressions, who answers, who asks) for queries
+QUERY: dict[str, tuple[list[str], tuple[str, ...], tuple[str, ...]]] = {
+    "goal_query": (["aif/*/goal"], ("selector", "worldmodel"),
+                   ("operator", "selector", "worldmodel")),
+    "propose": (["aif/*/policy/propose"], ("policy",), ("selector",)),
+    "efe": (["aif/*/worldmodel/efe"], ("worldmodel",), ("selector", "policy")),
+    "report": (["aif/*/selector/plan"], ("selector",), ("operator",)),
+    "bridge": (["aif/*/bridge/reset", "aif/*/bridge/state"], ("bridge",), ("operator",)),
+}
+SERVICES_WITH_TOKENS = ("bridge", "selector", "worldmodel", "policy")
+
+
+def _rule(rid: str, messages: list[str], flow: str, keys: list[str]) -> dict:
+    return {"id": rid, "permission": "allow", "flows": [flow], "messages": messages,
+            "key_exprs": keys}
+
+
+def acl_config() -> dict:
+    """Default deny; each key's writers and readers by certificate CN (deploy/tls-router.json5).
+
+    ingress = what a client sends the router, egress = what the router passes on to a client:
+    a put is allowed in from its writers only and out to its readers only; a query in from its
+    askers only and out to its answerers only, their replies the other way."""
+    rules: list[dict] = []
+    grants: dict[str, list[str]] = {r: [] for r in ROLES}
+
+    def grant(roles, rid, messages, flow, keys):
+        rules.append(_rule(rid, messages, flow, keys))
+        for r in roles:
+            grants[r].append(rid)
+
+    for g, (keys, writers, readers) in PUBLISH.items():
+        grant(writers, f"{g}-write", ["put", "delete"], "ingress", keys)
+        grant(writers, f"{g}-see-readers", ["declare_subscriber"], "egress", keys)
+        grant(readers, f"{g}-subscribe", ["declare_subscriber"], "ingress", keys)
+        grant(readers, f"{g}-receive", ["put", "delete"], "egress", keys)
+    for g, (keys, answerers, askers) in QUERY.items():
+        grant(answerers, f"{g}-serve", ["declare_queryable", "reply"], "ingress", keys)
+        grant(answerers, f"{g}-receive-queries", ["query"], "egress", keys)
+        grant(askers, f"{g}-ask", ["query"], "ingress", keys)
+        grant(askers, f"{g}-receive-replies", ["reply", "declare_queryable"], "egress", keys)
+    for s in SERVICES_WITH_TOKENS:  # a service may hold its own presence token only
+        grant((s,), f"alive-{s}", ["liveliness_token"], "ingress", [f"aif/*/alive/{s}/*"])
+    watchers = ("bridge", "selector", "worldmodel", "policy", "operator")
+    alive = ["aif/*/alive/**"]
+    grant(watchers, "alive-watch-in", ["declare_liveliness_subscriber", "liveliness_query"],
+          "ingress", alive)
+    grant(watchers, "alive-watch-out", ["liveliness_token", "reply",
+                                        "declare_liveliness_subscriber"], "egress", alive)
+    ros_lv = ["@ros2_lv/**"]  # zenoh-bridge-ros2dds announces its ROS graph here
+    grant(("robot",), "ros2-graph-in", ["liveliness_token", "declare_liveliness_subscriber",
+                                        "liveliness_query"], "ingress", ros_lv)
+    grant(("robot",), "ros2-graph-out", ["liveliness_token", "reply"], "egress", ros_lv)
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": r, "cert_common_names": [ROLE_CN[r]]} for r in ROLES],
+        "policies": [{"id": f"{r}-policy", "rules": grants[r], "subjects": [r]} for r in ROLES],
+    }
+
+
+TLS_DIR = "/etc/aifnav/tls"
+
+
+def tls_section(cn: str, listen: bool, tls_dir: str = TLS_DIR) -> dict:
+    side = "listen" if listen else "connect"
+    return {"root_ca_certificate": f"{tls_dir}/ca.pem",
+            f"{side}_private_key": f"{tls_dir}/{cn}/key.pem",
+            f"{side}_certificate": f"{tls_dir}/{cn}/cert.pem",
+            "enable_mtls": True}

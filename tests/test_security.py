@@ -1,0 +1,236 @@
+"""mTLS and the default-deny ACL by certificate CN (deploy/tls-router.json5), with real sessions.
+
+The router runs the shipped config (only the certificate paths and the port replaced). Refused:
+no certificate, a certificate of another CA, a CN the ACL does not name, and a listed CN writing
+a key it may not write; the intended hosts all work.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from conftest import free_port
+
+from aifnav import certs, protocol, transport
+
+DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tls")
+    certs.make_all(root / "ours", names=("intruder",))
+    certs.make_all(root / "other")  # the same CNs from another CA
+    return root
+
+
+def _conf(path: Path, tls_dir: Path, cn: str | None, endpoint: str, router: bool = False):
+    conf = zenoh.Config.from_file(str(path))
+    side = "listen" if router else "connect"
+    conf.insert_json5(f"{side}/endpoints", json.dumps([endpoint]))
+    tls = {"root_ca_certificate": str(tls_dir / "ca.pem"), "enable_mtls": True}
+    if cn is not None:
+        tls |= {f"{side}_certificate": str(tls_dir / cn / "cert.pem"),
+                f"{side}_private_key": str(tls_dir / cn / "key.pem")}
+    conf.insert_json5("transport/link/tls", json.dumps(tls))
+    return conf
+
+
+@pytest.fixture(scope="module")
+def tls_net(pki):
+    port = free_port()
+    router = zenoh.open(_conf(DEPLOY / "tls-router.json5", pki / "ours", certs.ROUTER,
+                              f"tls/127.0.0.1:{port}", router=True))
+    opened = []
+
+    def client(cn: str | None, ca: str = "ours"):
+        conf = _conf(DEPLOY / "tls-operator.json5", pki / ca, cn, f"tls/localhost:{port}")
+        s = zenoh.open(conf)
+        opened.append(s)
+        return s
+
+    yield client, port, pki
+    for s in opened:
+        s.close()
+    router.close()
+
+
+def _delivered(writer, reader, key: str, payload: bytes = b"x", wait: float = 1.0) -> bool:
+    got = threading.Event()
+    sub = reader.declare_subscriber(key, lambda s: got.set())
+    time.sleep(0.4)
+    writer.put(key, payload)
+    ok = got.wait(wait)
+    sub.undeclare()
+    return ok
+
+
+def _read(path: Path) -> dict:
+    """The deploy configs are JSON under // comment lines (valid json5)."""
+    return json.loads("\n".join(line for line in path.read_text().splitlines()
+                                if not line.startswith("//")))
+
+
+def test_the_shipped_acl_is_the_generated_one_and_default_deny():
+    conf = zenoh.Config.from_file(str(DEPLOY / "tls-router.json5"))  # zenoh takes it
+    acl = json.loads(conf.get_json("access_control"))
+    assert acl["default_permission"] == "deny" and acl["enabled"]
+    assert _read(DEPLOY / "tls-router.json5")["access_control"] == certs.acl_config()
+    for role, cn in certs.ROLE_CN.items():  # every host config connects as a CN the ACL names
+        name = "turtlebot4" if role == "robot" else role
+        c = zenoh.Config.from_file(str(DEPLOY / f"tls-{name}.json5"))
+        assert json.loads(c.get_json("mode")) == "client"
+        assert f"/{cn}/" in json.loads(c.get_json("transport/link/tls"))["connect_certificate"]
+
+
+def test_intended_hosts_work(tls_net):
+    client, _, _ = tls_net
+    bridge, selector = client("aifnav-bridge"), client("aifnav-selector")
+    wm, operator, robot = client("aifnav-worldmodel"), client("aifnav-operator"), client("turtlebot4")
+    assert _delivered(bridge, selector, protocol.key_obs())
+    assert _delivered(bridge, wm, protocol.key_obs())
+    assert _delivered(selector, bridge, protocol.key_plan())
+    assert _delivered(selector, bridge, protocol.key_heartbeat())
+    assert _delivered(operator, selector, protocol.key_goal())
+    assert _delivered(operator, bridge, protocol.key_episode())
+    assert _delivered(bridge, robot, protocol.ROS_CMD_VEL)
+    assert _delivered(robot, bridge, protocol.ROS_ODOM)
+    # queries: operator → bridge state, selector → world model EFE
+    q = bridge.declare_queryable(protocol.key_bridge_state(),
+                                 lambda q: q.reply(q.key_expr, b"state"))
+    e = wm.declare_queryable(protocol.key_efe(), lambda q: q.reply(q.key_expr, b"efe"))
+    time.sleep(0.4)
+    assert [r.ok.payload.to_bytes() for r in operator.get(protocol.key_bridge_state(),
+                                                          timeout=2.0) if r.ok] == [b"state"]
+    assert [r.ok.payload.to_bytes() for r in selector.get(protocol.key_efe(), timeout=2.0)
+            if r.ok] == [b"efe"]
+    # an operator may not ask the world model directly, nor may the bridge ask for a proposal
+    assert not [r for r in operator.get(protocol.key_efe(), timeout=1.0) if r.ok]
+    q.undeclare()
+    e.undeclare()
+    # presence: the selector sees the bridge's token
+    tok = transport.declare_alive(bridge, "tb4", "bridge", "sim")
+    time.sleep(0.4)
+    seen = [str(r.ok.key_expr) for r in selector.liveliness().get(protocol.key_alive_any(),
+                                                                  timeout=2.0) if r.ok]
+    assert "aif/tb4/alive/bridge/sim" in seen
+    tok.undeclare()
+
+
+@pytest.mark.parametrize("writer, key", [
+    ("aifnav-policy", protocol.key_plan()),  # only the selector drives
+    ("aifnav-operator", protocol.ROS_CMD_VEL),  # only the bridge commands the robot
+    ("aifnav-selector", protocol.ROS_CMD_VEL),
+    ("aifnav-worldmodel", protocol.key_obs()),  # only the bridge observes
+    ("aifnav-bridge", protocol.key_goal()),
+    ("turtlebot4", protocol.key_plan()),
+    ("intruder", protocol.key_plan()),  # a CN of our CA that the ACL does not name
+    ("intruder", protocol.ROS_CMD_VEL),
+])
+def test_a_cn_writing_a_key_it_may_not_is_refused(tls_net, writer, key):
+    client, _, _ = tls_net
+    reader = client({protocol.key_plan(): "aifnav-bridge", protocol.ROS_CMD_VEL: "turtlebot4",
+                     protocol.key_obs(): "aifnav-selector",
+                     protocol.key_goal(): "aifnav-selector"}[key])
+    w = client(writer)
+    assert not _delivered(w, reader, key)
+    # the same reader does get the key from its rightful writer
+    rightful = {protocol.key_plan(): "aifnav-selector", protocol.ROS_CMD_VEL: "aifnav-bridge",
+                protocol.key_obs(): "aifnav-bridge", protocol.key_goal(): "aifnav-operator"}[key]
+    assert _delivered(client(rightful), reader, key)
+
+
+def test_an_unlisted_cn_cannot_fake_presence_or_query(tls_net):
+    client, _, _ = tls_net
+    intruder, selector = client("intruder"), client("aifnav-selector")
+    tok = transport.declare_alive(intruder, "tb4", "bridge", "fake")
+    time.sleep(0.4)
+    seen = [str(r.ok.key_expr) for r in selector.liveliness().get(protocol.key_alive_any(),
+                                                                  timeout=1.0) if r.ok]
+    assert "aif/tb4/alive/bridge/fake" not in seen
+    tok.undeclare()
+    bridge = client("aifnav-bridge")
+    q = bridge.declare_queryable(protocol.key_bridge_reset(), lambda q: q.reply(q.key_expr, b"r"))
+    time.sleep(0.4)
+    assert not [r for r in intruder.get(protocol.key_bridge_reset(), timeout=1.0) if r.ok]
+    q.undeclare()
+
+
+@pytest.mark.parametrize("case", ["no certificate", "wrong CA"])
+def test_clients_without_a_certificate_of_our_ca_cannot_connect(tls_net, case):
+    client, port, pki = tls_net
+    with pytest.raises(zenoh.ZError):
+        if case == "no certificate":
+            client(None)
+        else:
+            client("aifnav-selector", ca="other")
+
+
+def test_a_clear_message_names_endpoint_certificate_and_what_to_check(tls_net):
+    _, port, pki = tls_net
+    conf = _conf(DEPLOY / "tls-selector.json5", pki / "other", "aifnav-selector",
+                 f"tls/localhost:{port}")
+    with pytest.raises(transport.ConnectError) as info:
+        transport.open_checked(conf)
+    text = str(info.value)
+    assert f"localhost:{port}" in text and "CN=aifnav-selector" in text
+    assert "same CA" in text and "ACL" in text
+    # a certificate of another CA than the one configured: refused before connecting
+    conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(pki / "ours"
+                                                                               / "ca.pem")))
+    with pytest.raises(transport.ConnectError, match="not signed by the CA"):
+        transport.open_checked(conf)
+
+
+def test_router_cli_honours_its_config_and_refuses_missing_certificates(tmp_path, pki):
+    port = free_port()
+    conf = _read(DEPLOY / "tls-router.json5")
+    conf["listen"]["endpoints"] = [f"tls/127.0.0.1:{port}"]
+    conf["transport"]["link"]["tls"] |= {
+        "root_ca_certificate": str(pki / "ours" / "ca.pem"),
+        "listen_certificate": str(pki / "ours" / certs.ROUTER / "cert.pem"),
+        "listen_private_key": str(pki / "ours" / certs.ROUTER / "key.pem")}
+    good = tmp_path / "router.json5"
+    good.write_text(json.dumps(conf))
+    proc = subprocess.Popen([sys.executable, "-m", "aifnav.cli", "router", "--config", str(good)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        time.sleep(2.0)
+        assert proc.poll() is None
+        sel = zenoh.open(_conf(DEPLOY / "tls-selector.json5", pki / "ours", "aifnav-selector",
+                               f"tls/localhost:{port}"))
+        sel.close()
+        out = proc.stdout.read1().decode() if proc.stdout else ""
+        assert f"tls/127.0.0.1:{port}" in out and "access control" in out
+        assert "7447" not in out  # not the plain-TCP default it used to put in its place
+    finally:
+        proc.terminate()
+        proc.wait(5)
+    conf["transport"]["link"]["tls"]["listen_certificate"] = str(tmp_path / "absent.pem")
+    bad = tmp_path / "bad.json5"
+    bad.write_text(json.dumps(conf))
+    res = subprocess.run([sys.executable, "-m", "aifnav.cli", "router", "--config", str(bad)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode != 0 and "absent.pem does not exist" in res.stderr
+
+
+def test_certs_cli_makes_a_ca_and_every_cn_the_acl_names(tmp_path):
+    from aifnav import cli
+
+    assert cli.main(["certs", "--out", str(tmp_path / "t")]) == 0
+    for cn in certs.CERTS:
+        info = certs.check(tmp_path / "t" / "ca.pem", tmp_path / "t" / cn / "cert.pem",
+                           tmp_path / "t" / cn / "key.pem")
+        assert info.cn == cn
+    named = {c for s in certs.acl_config()["subjects"] for c in s["cert_common_names"]}
+    assert named == set(certs.CERTS) - {certs.ROUTER}
+    with pytest.raises(SystemExit, match="exists"):
+        cli.main(["certs", "--out", str(tmp_path / "t")])
+
