@@ -93,7 +93,8 @@ def test_the_shipped_acl_is_the_generated_one_and_default_deny():
 def test_intended_hosts_work(tls_net):
     client, _, _ = tls_net
     bridge, selector = client("aifnav-bridge"), client("aifnav-selector")
-    wm, operator, robot = client("aifnav-worldmodel"), client("aifnav-operator"), client("turtlebot4")
+    wm, operator = client("aifnav-worldmodel"), client("aifnav-operator")
+    robot = client("turtlebot4")
     assert _delivered(bridge, selector, protocol.key_obs())
     assert _delivered(bridge, wm, protocol.key_obs())
     assert _delivered(selector, bridge, protocol.key_plan())
