@@ -16,7 +16,7 @@ from contextlib import contextmanager
 
 import zenoh
 
-from aifnav import presets, protocol
+from aifnav import presets, protocol, sdnotify
 
 log = logging.getLogger(__name__)
 
@@ -271,6 +271,16 @@ class RemoteError(RuntimeError):
     """A queryable answered ``reply_err``."""
 
 
+def serve_until(stop: StopFlag, threads=()) -> None:
+    """Block until SIGINT/SIGTERM while telling systemd the service is up and alive (READY=1,
+    then watchdog pings while ``threads`` live: aifnav.sdnotify)."""
+    dog = sdnotify.Watchdog(threads).start()
+    try:
+        stop.wait()
+    finally:
+        dog.stop()
+
+
 class StopFlag:
     """Set by SIGINT/SIGTERM; services poll it or wait on it instead of ``while True: sleep``."""
 
@@ -300,5 +310,5 @@ def run_router(conf: zenoh.Config, stop: StopFlag) -> None:
                  _json(conf, "listen/endpoints"),
                  " with access control" if (_json(conf, "access_control") or {}).get("enabled")
                  else "")
-        stop.wait()
+        serve_until(stop)
     log.info("router stopped")

@@ -1,7 +1,16 @@
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
 import zenoh
+from conftest import free_port
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 
@@ -10,3 +19,87 @@ DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 def test_deploy_configs_are_valid_zenoh_configs(path):
     conf = zenoh.Config.from_file(str(path))
     assert conf.get_json("mode").strip('"') in ("peer", "client", "router")
+
+
+UNITS = sorted((DEPLOY / "systemd").glob("*.service"))
+
+
+@pytest.mark.parametrize("unit", UNITS, ids=lambda p: p.name)
+def test_units_run_as_their_own_user_with_a_watchdog(unit):
+    text = unit.read_text()
+    for line in ("User=aifnav", "Type=notify", "Restart=always", "NotifyAccess=main"):
+        assert line in text.splitlines(), (unit.name, line)
+    assert "WatchdogSec=" in text and "--config /etc/aifnav/tls-" in text
+    if shutil.which("systemd-analyze"):
+        res = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True,
+                             text=True, timeout=60)
+        problems = [ln for ln in (res.stdout + res.stderr).splitlines()
+                    if ln.strip() and "is not executable" not in ln]  # /opt/aifnav: not here
+        assert not problems, problems
+
+
+def _listen(sock: socket.socket, timeout: float) -> list[tuple[float, str]]:
+    got, deadline = [], time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        sock.settimeout(max(0.01, deadline - time.monotonic()))
+        try:
+            got.append((time.monotonic(), sock.recv(4096).decode()))
+        except TimeoutError:
+            break
+    return got
+
+
+def test_a_frozen_service_stops_its_watchdog_pings(tmp_path):
+    """sd_notify as systemd sees it: READY=1, pings every WatchdogSec/2, none while frozen."""
+    path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    port = free_port()
+    env = {**os.environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "400000"}
+    proc = subprocess.Popen([sys.executable, "-m", "aifnav.cli", "router", "--listen",
+                             f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"], env=env)
+    try:
+        _ready_seen(sock, 15.0)
+        first = _listen(sock, 1.0)
+        assert sum(m == "WATCHDOG=1" for _, m in first) >= 3, first
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(0.05)
+        _listen(sock, 0.05)  # drain one in flight
+        frozen = _listen(sock, 1.0)
+        assert not any(m == "WATCHDOG=1" for _, m in frozen), frozen
+        proc.send_signal(signal.SIGCONT)
+        assert any(m == "WATCHDOG=1" for _, m in _listen(sock, 1.0))
+    finally:
+        proc.send_signal(signal.SIGCONT)
+        proc.terminate()
+        proc.wait(10)
+        sock.close()
+
+
+def _ready_seen(sock: socket.socket, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for _, msg in _listen(sock, 0.5):
+            if msg == "READY=1":
+                return True
+    raise AssertionError("no READY=1 within the timeout")
+
+
+def test_a_dead_worker_thread_stops_the_pings(tmp_path, monkeypatch):
+    from aifnav import sdnotify
+
+    path = str(tmp_path / "n.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    monkeypatch.setenv("NOTIFY_SOCKET", path)
+    monkeypatch.setenv("WATCHDOG_USEC", "200000")
+    worker = threading.Thread(target=time.sleep, args=(0.5,))
+    worker.start()
+    dog = sdnotify.Watchdog([worker]).start()
+    got = _listen(sock, 1.5)
+    dog.stop()
+    sock.close()
+    assert got[0][1] == "READY=1"
+    pings = [t for t, m in got if m == "WATCHDOG=1"]
+    assert len(pings) >= 3 and pings[-1] < got[0][0] + 0.75  # none after the worker ended
+    assert any(m.startswith("STATUS=worker") for _, m in got)

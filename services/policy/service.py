@@ -17,12 +17,13 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
+import threading
 import time
 
 import numpy as np
 import torch
 
-from aifnav import protocol, transport
+from aifnav import protocol, sdnotify, transport
 from aifnav.models import checkpoint, efe
 from aifnav.models.policy.cem import CEMPolicy
 from aifnav.models.policy.config import CEMConfig, model_config
@@ -88,6 +89,7 @@ def serve(session, robot: str, policy, stop: transport.StopFlag) -> None:
     queryable = session.declare_queryable(protocol.key_propose(robot), enqueue)
     token = transport.declare_alive(session, robot, "policy", policy.kind)
     log.info("policy %s serving %s", policy.kind, protocol.key_propose(robot))
+    dog = sdnotify.Watchdog([threading.current_thread()]).start()
     try:
         while not stop.is_set():
             try:
@@ -96,6 +98,7 @@ def serve(session, robot: str, policy, stop: transport.StopFlag) -> None:
                 continue
             _respond(policy, query)
     finally:
+        dog.stop()
         token.undeclare()
         queryable.undeclare()
         while not pending.empty():  # answer nobody late; finish the queries we hold

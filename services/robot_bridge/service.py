@@ -419,7 +419,7 @@ def run(args: argparse.Namespace) -> int:
     stop = transport.StopFlag().install()
     with transport.open_session(transport.config_from_args(args)) as session:
         bridge = Bridge(session, backend, cfg).start()
-        stop.wait()
+        transport.serve_until(stop, bridge._threads)
         bridge.close()
     backend.close()
     return 0

@@ -428,6 +428,6 @@ def run(args: argparse.Namespace) -> int:
     stop = transport.StopFlag().install()
     with transport.open_session(transport.config_from_args(args)) as session:
         selector = Selector(session, cfg).start()
-        stop.wait()
+        transport.serve_until(stop, [selector.thread, selector.beat])
         selector.close()
     return 0

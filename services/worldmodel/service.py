@@ -267,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
     with transport.open_session(transport.config_from_args(args)) as session:
         service = WorldModelService(session, engine, args.robot or [protocol.DEFAULT_ROBOT],
                                     engine.kind).start()
-        stop.wait()
+        transport.serve_until(stop, [service.thread])
         service.close()
     return 0
 
