@@ -101,13 +101,19 @@ def make_cert(out: Path, ca_cert, ca_key, cn: str, days: int = 365,
     return d
 
 
+ROBOT = "turtlebot4"
+ROBOT_NAMES = ("turtlebot4", "turtlebot4.local", "localhost")
+
+
 def make_all(out: Path, days: int = 365, router_hosts: tuple[str, ...] = (),
-             names: tuple[str, ...] = ()) -> list[str]:
-    """The CA and a certificate for every CN of :data:`CERTS` (and ``names``)."""
+             names: tuple[str, ...] = (), robot_hosts: tuple[str, ...] = ()) -> list[str]:
+    """The CA and a certificate for every CN of :data:`CERTS` (and ``names``). The router's and
+    the robot's (its zenoh-bridge-ros2dds listens for the bridge) also name their hosts."""
     ca_cert, ca_key = make_ca(out, days)
     made = []
     for cn in (*CERTS, *names):
-        hosts = (*ROUTER_NAMES, "127.0.0.1", *router_hosts) if cn == ROUTER else ()
+        hosts = {ROUTER: (*ROUTER_NAMES, "127.0.0.1", *router_hosts),
+                 ROBOT: (*ROBOT_NAMES, "127.0.0.1", *robot_hosts)}.get(cn, ())
         make_cert(out, ca_cert, ca_key, cn, days, hosts)
         made.append(cn)
     return made
@@ -161,6 +167,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--days", type=int, default=365)
     parser.add_argument("--router-host", action="append", default=[], metavar="NAME|IP",
                         help="another name or address clients reach the router by (repeatable)")
+    parser.add_argument("--robot-host", action="append", default=[], metavar="NAME|IP",
+                        help="another name or address the bridge reaches the robot by")
     parser.add_argument("--name", action="append", default=[], metavar="CN",
                         help="an extra certificate (e.g. a second operator; add it to the ACL)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing CA")
@@ -171,7 +179,8 @@ def run(args: argparse.Namespace) -> int:
     if (out / "ca.pem").exists() and not args.force:
         raise SystemExit(f"{out / 'ca.pem'} exists: a new CA would invalidate every certificate "
                          f"it signed (--force to replace it)")
-    for cn in make_all(out, args.days, tuple(args.router_host), tuple(args.name)):
+    for cn in make_all(out, args.days, tuple(args.router_host), tuple(args.name),
+                       tuple(args.robot_host)):
         print(f"{out / cn}/cert.pem  CN={cn}  {CERTS.get(cn, '(extra)')}")
     print(f"{out / 'ca.pem'}  the CA; keep {out / 'ca.key'} off the robots")
     return 0
@@ -255,6 +264,18 @@ def acl_config() -> dict:
         "subjects": [{"id": r, "cert_common_names": [ROLE_CN[r]]} for r in ROLES],
         "policies": [{"id": f"{r}-policy", "rules": grants[r], "subjects": [r]} for r in ROLES],
     }
+
+
+def robot_acl_config() -> dict:
+    """The robot's own router (its zenoh-bridge-ros2dds): default deny, and the bridge alone may
+    command it and read its topics (its own ROS side is local, under no ACL)."""
+    full = acl_config()
+    policy = next(p for p in full["policies"] if p["subjects"] == ["bridge"])
+    keep = [r for r in policy["rules"] if r.startswith(("cmd_vel-", "robot_topics-"))]
+    return {"enabled": True, "default_permission": "deny",
+            "rules": [r for r in full["rules"] if r["id"] in keep],
+            "subjects": [s for s in full["subjects"] if s["id"] == "bridge"],
+            "policies": [{"id": "bridge-policy", "rules": keep, "subjects": ["bridge"]}]}
 
 
 TLS_DIR = "/etc/aifnav/tls"

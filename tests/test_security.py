@@ -83,11 +83,15 @@ def test_the_shipped_acl_is_the_generated_one_and_default_deny():
     acl = json.loads(conf.get_json("access_control"))
     assert acl["default_permission"] == "deny" and acl["enabled"]
     assert _read(DEPLOY / "tls-router.json5")["access_control"] == certs.acl_config()
-    for role, cn in certs.ROLE_CN.items():  # every host config connects as a CN the ACL names
-        name = "turtlebot4" if role == "robot" else role
+    for name, cn in [(r, c) for r, c in certs.ROLE_CN.items() if r != "robot"] + [
+            ("bridge-robot", "aifnav-bridge")]:  # every client connects as a CN the ACL names
         c = zenoh.Config.from_file(str(DEPLOY / f"tls-{name}.json5"))
         assert json.loads(c.get_json("mode")) == "client"
         assert f"/{cn}/" in json.loads(c.get_json("transport/link/tls"))["connect_certificate"]
+    robot = _read(DEPLOY / "tls-turtlebot4.json5")  # the robot's own router: the bridge only
+    assert robot["mode"] == "router" and robot["access_control"] == certs.robot_acl_config()
+    assert robot["access_control"]["subjects"] == [{"id": "bridge",
+                                                    "cert_common_names": ["aifnav-bridge"]}]
 
 
 def test_intended_hosts_work(tls_net):

@@ -13,6 +13,10 @@ dead-man: a step is due only while the selector's heartbeat (or a plan) came les
 within 0.35 s whatever else failed; in lockstep a lapsed lease freezes time instead (the robot is
 at zero either way) and the plan goes on when the heartbeat is back, so evaluation stays exact.
 
+The robot's own topics (cmd_vel out; camera, odometry, hazards in) may travel on a second session
+straight to the robot's ``zenoh-bridge-ros2dds`` (``--robot-config``), so that the stop command
+reaches the robot even when the aifnav router or the link to the GPU host is what failed.
+
 Recovery: a bridge that has not been told an episode since it started adopts the one the
 selector's heartbeat names, so a restarted bridge rejoins the running episode by itself.
 """
@@ -64,8 +68,11 @@ class BridgeConfig(BaseModel):
 class Bridge:
     """The bridge's Zenoh wiring around a :class:`~services.robot_bridge.backend.Backend`."""
 
-    def __init__(self, session: zenoh.Session, backend: Backend, cfg: BridgeConfig) -> None:
+    def __init__(self, session: zenoh.Session, backend: Backend, cfg: BridgeConfig,
+                 robot_session: zenoh.Session | None = None) -> None:
+        """``robot_session``: where the robot's topics are (default: ``session``)."""
         self.session = session
+        robot = robot_session or session
         self.backend = backend
         self.cfg = cfg
         self.player = PlanPlayer(cfg.lease_s)
@@ -105,10 +112,12 @@ class Bridge:
             self._loops = [loop]
         elif isinstance(backend, StreamingBackend):  # the robot's own clock; topics in, cmd out
             ns = cfg.namespace
-            self.pub_cmd = session.declare_publisher(protocol.ros_key(protocol.ROS_CMD_VEL, ns))
+            self.pub_cmd = robot.declare_publisher(
+                protocol.ros_key(protocol.ROS_CMD_VEL, ns), priority=zenoh.Priority.REAL_TIME,
+                express=True)
             self._decls.append(self.pub_cmd)
-            self._decls += [session.declare_subscriber(protocol.ros_key(topic, ns),
-                                                       self._ros_handler(handler, topic))
+            self._decls += [robot.declare_subscriber(protocol.ros_key(topic, ns),
+                                                     self._ros_handler(handler, topic))
                             for topic, handler in backend.subscriptions().items()]
             self._loops = [self._control_loop, self._obs_loop]
         else:
@@ -403,6 +412,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stamped", action="store_true", help="ros2: cmd_vel is TwistStamped")
     parser.add_argument("--distro", default="humble", choices=["humble", "jazzy"])
     parser.add_argument("--control-hz", type=float, default=20.0)
+    parser.add_argument("--robot-config", default=None, metavar="FILE.json5",
+                        help="ros2: a second session straight to the robot's zenoh-bridge-ros2dds "
+                             "for its topics, so a stop reaches it whatever else failed")
     transport.add_zenoh_args(parser)
 
 
@@ -417,9 +429,17 @@ def run(args: argparse.Namespace) -> int:
         start = (p.x, p.y, p.yaw)
     backend = make_backend(cfg, start)
     stop = transport.StopFlag().install()
-    with transport.open_session(transport.config_from_args(args)) as session:
-        bridge = Bridge(session, backend, cfg).start()
-        transport.serve_until(stop, bridge._threads)
-        bridge.close()
+    robot = None
+    if args.robot_config:
+        robot = transport.open_checked(transport.make_config(
+            config_file=args.robot_config, lease_ms=args.lease_ms))
+    try:
+        with transport.open_session(transport.config_from_args(args)) as session:
+            bridge = Bridge(session, backend, cfg, robot).start()
+            transport.serve_until(stop, bridge._threads)
+            bridge.close()
+    finally:
+        if robot is not None:
+            robot.close()
     backend.close()
     return 0
