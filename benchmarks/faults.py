@@ -49,7 +49,7 @@ HOST = {"router": "robot", "bridge": "robot", "robot": "robot",
         "worldmodel": "gpu", "policy": "gpu", "selector": "gpu", "operator": "gpu"}
 SERVICES = ("router", "bridge", "worldmodel", "policy", "selector")
 UP_LINE = {"router": "zenoh router", "bridge": "bridge up", "worldmodel": "world model",
-           "policy": "serving", "selector": "selector up"}
+           "policy": "serving", "selector": "selector up", "robot": "stand-in robot up"}
 
 
 def sh(*cmd: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -357,6 +357,7 @@ def main_robot(args) -> int:
     stop = transport.StopFlag().install()
     with transport.open_session(transport.make_config(config_file=args.config)) as s:
         sub = s.declare_subscriber(protocol.ROS_CMD_VEL, on_cmd)
+        print("stand-in robot up", flush=True)
         dt = 1 / 15
         while not stop.wait(dt):
             with lock:
