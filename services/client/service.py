@@ -59,13 +59,12 @@ class Client:
             self.pub_goal.put(goal.encode())
             if not any(s == "selector" for s, _ in self.alive()):
                 return goal
-            try:
-                held = transport.request(self.session, protocol.key_goal(self.robot),
+            # the selector and the world model both hold the goal: any one holding this one
+            # confirms that it arrived (the other may still be busy folding it in)
+            held = transport.request_all(self.session, protocol.key_goal(self.robot),
                                          protocol.Ask(), protocol.Goal, 1.0)
-                if held.stamp == goal.stamp:
-                    return goal
-            except (TimeoutError, transport.RemoteError):
-                pass
+            if any(h.stamp == goal.stamp for h in held):
+                return goal
             if time.monotonic() > deadline:
                 raise TimeoutError("the selector did not confirm the goal")
             time.sleep(0.2)
