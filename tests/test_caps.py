@@ -12,16 +12,12 @@ import zlib
 import cv2
 import numpy as np
 import pytest
-import torch
 from conftest import wait_alive
+from worldmodel_util import tiny_engine
 
-from aifnav import presets, protocol, transport
+from aifnav import protocol, transport
 from aifnav.models.policy.config import model_config
 from aifnav.models.policy.registry import POLICIES
-from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
-from aifnav.models.worldmodel.engine import Engine
-from aifnav.models.worldmodel.feature import FeatureEncoder
-from aifnav.models.worldmodel.registry import build_world_model
 from services.policy.service import MAX_QUEUED
 from services.worldmodel.service import MAX_PENDING, WorldModelService
 from tests.policy_util import propose_request, serving
@@ -151,10 +147,7 @@ def test_payload_over_the_cap_is_refused_before_unpacking():
 
 
 def _engine():
-    torch.manual_seed(0)
-    wm = build_world_model(world_model_config("mtrssm", "tiny"))
-    f = FeatureEncoder(presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, "tiny"))
-    return Engine(wm, f, torch.device("cpu"))
+    return tiny_engine()
 
 
 def _efe(b, seed=1, timeout=20.0):

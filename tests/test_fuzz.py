@@ -15,16 +15,12 @@ import time
 import msgpack
 import numpy as np
 import pytest
-import torch
 from conftest import wait_alive
+from worldmodel_util import tiny_engine
 
-from aifnav import presets, protocol, ros_msgs, transport
+from aifnav import protocol, ros_msgs, transport
 from aifnav.models.policy.config import model_config
 from aifnav.models.policy.registry import POLICIES
-from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
-from aifnav.models.worldmodel.engine import Engine
-from aifnav.models.worldmodel.feature import FeatureEncoder
-from aifnav.models.worldmodel.registry import build_world_model
 from services.robot_bridge.ros2 import Ros2Backend
 from services.robot_bridge.service import Bridge, BridgeConfig
 from services.robot_bridge.sim import SimBackend
@@ -127,10 +123,7 @@ def _pack(rng, obj) -> bytes:
 
 
 def _engine():
-    torch.manual_seed(0)
-    wm = build_world_model(world_model_config("mtrssm", "tiny"))
-    f = FeatureEncoder(presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, "tiny"))
-    return Engine(wm, f, torch.device("cpu"))
+    return tiny_engine()
 
 
 def test_fuzz_every_key_no_crash_no_hang_no_motion(zenoh_pair):

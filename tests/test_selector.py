@@ -81,9 +81,20 @@ def net(zenoh_pair):
                          lambda s: plans.append(protocol.decode(protocol.Plan,
                                                                 s.payload.to_bytes())))
     stand = StandIns(b)
-    bridge = transport.declare_alive(b, "tb4", "bridge", "stand-in")
+    stand.bridge = transport.declare_alive(b, "tb4", "bridge", "stand-in")
     yield a, b, stand, plans
-    bridge.undeclare()
+    stand.bridge.undeclare()
+
+
+def _started(a, b, stand, cfg: SelectorConfig | None = None) -> Selector:
+    """Policy and world model up, a selector, a goal and the first observation."""
+    stand.start_policy()
+    stand.start_worldmodel()
+    sel = Selector(a, cfg or SelectorConfig()).start()
+    time.sleep(0.3)
+    b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
+    _obs(b, 0)
+    return sel
 
 
 def _report(b):
@@ -160,13 +171,8 @@ def test_missing_services_publish_no_plan_say_why_and_resume(net):
 
 def test_episode_reset_clears_n_and_drops_old_observations(net):
     a, b, stand, plans = net
-    stand.start_policy()
-    stand.start_worldmodel()
-    sel = Selector(a, SelectorConfig()).start()
+    sel = _started(a, b, stand)
     try:
-        time.sleep(0.3)
-        b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
-        _obs(b, 0)
         _wait(lambda: _report(b).status == "ok")
         b.put(protocol.key_episode(), protocol.Episode(episode=3).encode())
         _wait(lambda: _report(b).episode == 3)
@@ -185,13 +191,8 @@ def test_plan_bookkeeping_counts_from_when_the_plan_starts_executing(net):
     plan early in the books: losing the world model after the plan's nominal end (decision step
     + T_a) but before its real end (start step + T_a) must still send the stop plan."""
     a, b, stand, plans = net
-    stand.start_policy()
-    stand.start_worldmodel()
-    sel = Selector(a, SelectorConfig()).start()
+    sel = _started(a, b, stand)
     try:
-        time.sleep(0.3)
-        b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
-        _obs(b, 0)
         _wait(lambda: len(plans) == 1)
         decided_at = 0
         for k in range(1, 11):  # the plan reaches the robot 10 steps after the decision began
@@ -231,31 +232,20 @@ def test_heartbeat_vouches_only_while_the_producers_are_alive(net):
         sel.close()
 
 
-def test_no_plans_on_observations_of_a_bridge_that_is_gone(zenoh_pair):
-    a, b, _ = zenoh_pair
-    plans = []
-    b.declare_subscriber(protocol.key_plan(), lambda s: plans.append(
-        protocol.decode(protocol.Plan, s.payload.to_bytes())))
-    stand = StandIns(b)
-    stand.start_policy()
-    stand.start_worldmodel()
-    bridge = transport.declare_alive(b, "tb4", "bridge", "stand-in")
-    sel = Selector(a, SelectorConfig()).start()
+def test_no_plans_on_observations_of_a_bridge_that_is_gone(net):
+    a, b, stand, plans = net
+    sel = _started(a, b, stand)
     try:
-        time.sleep(0.3)
-        b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
-        _obs(b, 0)
         _wait(lambda: len(plans) == 1)
-        bridge.undeclare()  # the bridge dies; its last observation is all the selector has
+        stand.bridge.undeclare()  # the bridge dies; its last observation is all the selector has
         _wait(lambda: "bridge service not alive" in _report(b).reason)
         time.sleep(2.5)  # past start_s: the first plan never started, and still no new plan
         assert [p for p in plans if not p.plan_id.startswith("stop")] == plans[:1]
-        bridge = transport.declare_alive(b, "tb4", "bridge", "stand-in")  # restarted
+        stand.bridge = transport.declare_alive(b, "tb4", "bridge", "stand-in")  # restarted
         _obs(b, 0)
         _wait(lambda: len([p for p in plans if not p.plan_id.startswith("stop")]) == 2)
     finally:
         sel.close()
-        bridge.undeclare()
 
 
 def test_a_restarted_selector_takes_the_goal_from_the_service_holding_it(net):

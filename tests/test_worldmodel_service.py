@@ -8,25 +8,18 @@ import time
 import msgpack
 import numpy as np
 import pytest
-import torch
 import zenoh
 from conftest import wait_alive
+from worldmodel_util import tiny_engine
 
-from aifnav import presets, protocol, transport
-from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
-from aifnav.models.worldmodel.engine import Engine
-from aifnav.models.worldmodel.feature import FeatureEncoder
-from aifnav.models.worldmodel.registry import build_world_model
+from aifnav import protocol, transport
 from services.worldmodel.service import WorldModelService
 
 BLOCK = zenoh.CongestionControl.BLOCK
 
 
 def _engine():
-    torch.manual_seed(0)
-    wm = build_world_model(world_model_config("mtrssm", "tiny"))
-    f = FeatureEncoder(presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, "tiny"))
-    return Engine(wm, f, torch.device("cpu"))
+    return tiny_engine()
 
 
 def _rgb(v):

@@ -39,3 +39,19 @@ def make_dataset(root: Path, episodes: int = 3, steps: int = 48, seed: int = 0,
                 y += 0.2 * a[0] * np.sin(yaw)
             w.end_episode()
     return Path(root)
+
+
+def tiny_engine():
+    """An untrained tiny MTRSSM and f behind the world-model service's Engine (seed 0)."""
+    import torch
+
+    from aifnav import presets
+    from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
+    from aifnav.models.worldmodel.engine import Engine
+    from aifnav.models.worldmodel.feature import FeatureEncoder
+    from aifnav.models.worldmodel.registry import build_world_model
+
+    torch.manual_seed(0)
+    wm = build_world_model(world_model_config("mtrssm", "tiny"))
+    f = FeatureEncoder(presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, "tiny"))
+    return Engine(wm, f, torch.device("cpu"))
