@@ -16,7 +16,7 @@ from contextlib import contextmanager
 
 import zenoh
 
-from aifnav import protocol
+from aifnav import presets, protocol, sdnotify
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +66,13 @@ def add_zenoh_args(parser: argparse.ArgumentParser,
                    help="turn off multicast scouting (tests, isolated networks)")
     g.add_argument("--no-shm", action="store_true",
                    help="turn off shared memory (benchmarks: loopback then resembles a link)")
+    g.add_argument("--lease-ms", type=int, default=presets.ZENOH_LEASE_MS,
+                   help="link lease this session advertises: a peer that stops answering (frozen, "
+                        "unplugged) is dropped after it (default %(default)s ms; a value set in "
+                        "--config wins over this default)")
+
+
+_ZENOH_DEFAULT_LEASE = "10000"
 
 
 def make_config(
@@ -75,9 +82,16 @@ def make_config(
     config_file: str | None = None,
     multicast_scouting: bool = True,
     shared_memory: bool | None = None,
+    lease_ms: int | None = presets.ZENOH_LEASE_MS,
 ) -> zenoh.Config:
-    """Build a ``zenoh.Config``: json5 file first, then each explicit setting over it."""
+    """Build a ``zenoh.Config``: json5 file first, then each explicit setting over it.
+
+    ``lease_ms`` replaces zenoh's default link lease (10 s) unless the file sets its own: the
+    dead-man (DESIGN §4) needs a frozen peer's liveliness gone in well under a second."""
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if lease_ms is not None and conf.get_json("transport/link/tx/lease") == _ZENOH_DEFAULT_LEASE:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+        conf.insert_json5("transport/link/tx/keep_alive", json.dumps(presets.ZENOH_KEEP_ALIVE))
     if mode:
         conf.insert_json5("mode", json.dumps(mode))
     if connect:
@@ -99,6 +113,7 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
         config_file=args.config,
         multicast_scouting=not args.no_multicast_scouting,
         shared_memory=False if args.no_shm else None,
+        lease_ms=getattr(args, "lease_ms", presets.ZENOH_LEASE_MS),
     )
 
 
@@ -114,14 +129,87 @@ def local_config(
     )
 
 
+class ConnectError(SystemExit):
+    """A session that could not open; the text says which endpoint, which certificate, what to
+    check (a SystemExit, so a command ends with that text rather than a traceback)."""
+
+
+def _json(conf: zenoh.Config, key: str):
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:  # noqa: BLE001 - absent keys read as None
+        return None
+
+
+def tls_files(conf: zenoh.Config) -> dict[str, str] | None:
+    """The TLS files a config uses on its side (router: listen, else connect); None if no TLS
+    endpoint is configured."""
+    mode = _json(conf, "mode") or "peer"
+    listen = _json(conf, "listen/endpoints") or []
+    connect = _json(conf, "connect/endpoints") or []
+    if isinstance(listen, dict):
+        listen = listen.get(mode, [])
+    if isinstance(connect, dict):
+        connect = connect.get(mode, [])
+    side = "listen" if mode == "router" else "connect"
+    eps = listen if side == "listen" else connect
+    if not any(str(e).startswith(("tls/", "quic/")) for e in eps):
+        return None
+    tls = _json(conf, "transport/link/tls") or {}
+    files = {"ca": tls.get("root_ca_certificate")}
+    if tls.get("enable_mtls") or side == "listen":
+        files |= {"cert": tls.get(f"{side}_certificate"), "key": tls.get(f"{side}_private_key")}
+    files["endpoints"] = ", ".join(map(str, eps))
+    return files
+
+
+def check_tls(conf: zenoh.Config) -> str:
+    """Refuse a TLS config whose files are missing, unreadable, expired or not from its CA,
+    before zenoh gets to fail obscurely; → a line describing the certificate ('' if no TLS)."""
+    from aifnav import certs  # cryptography loads only where TLS is configured
+
+    files = tls_files(conf)
+    if files is None:
+        return ""
+    missing = [k for k in ("ca", "cert", "key") if k in files and not files[k]]
+    if missing:
+        raise ConnectError(f"TLS endpoint {files['endpoints']} but transport/link/tls names no "
+                           f"{' / '.join(missing)} file")
+    if "cert" not in files:
+        return f"CA {files['ca']}"
+    try:
+        info = certs.check(files["ca"], files["cert"], files["key"])
+    except ValueError as exc:
+        raise ConnectError(f"TLS on {files['endpoints']}: {exc}") from exc
+    return f"certificate {files['cert']} (CN={info.cn}), CA {files['ca']}"
+
+
 @contextmanager
 def open_session(conf: zenoh.Config) -> Iterator[zenoh.Session]:
-    """A zenoh session that is always closed, so processes exit promptly."""
-    session = zenoh.open(conf)
+    """A zenoh session that is always closed, so processes exit promptly.
+
+    TLS files are checked first; a session that cannot open says which endpoint, which
+    certificate and what to check."""
+    session = open_checked(conf)
     try:
         yield session
     finally:
         session.close()
+
+
+def open_checked(conf: zenoh.Config) -> zenoh.Session:
+    who = check_tls(conf)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        mode = _json(conf, "mode") or "peer"
+        eps = _json(conf, "connect/endpoints") or _json(conf, "listen/endpoints")
+        hint = ""
+        if who:
+            hint = (f" with {who}. Check: the router is up and listens there; its certificate "
+                    f"names the host you connect to; both certificates come from the same CA; "
+                    f"your CN is one the router's ACL names (deploy/tls-router.json5)")
+        raise ConnectError(f"zenoh session ({mode}) could not open on {eps}{hint}: {exc}") from exc
 
 
 def declare_alive(session: zenoh.Session, robot: str, service: str, kind: str):
@@ -151,8 +239,46 @@ def request(session: zenoh.Session, key: str, message, reply_cls, timeout: float
     raise TimeoutError(f"{key}: no reply within {timeout:.1f} s")
 
 
+def request_all(session: zenoh.Session, key: str, message, reply_cls, timeout: float) -> list:
+    """One query → every well-formed reply decoded as ``reply_cls`` (errors and junk skipped)."""
+    out = []
+    for reply in session.get(key, payload=message.encode(), timeout=timeout,
+                             consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is not None:
+            try:
+                out.append(protocol.decode(reply_cls, reply.ok.payload.to_bytes()))
+            except protocol.ProtocolError as exc:
+                log.warning("%s: malformed reply ignored: %s", key, exc)
+    return out
+
+
+def recover_episode(session: zenoh.Session, robot: str,
+                    timeout: float = 1.0) -> protocol.Episode | None:
+    """The running episode as the services holding it answer on ``episode`` (newest stamp), so a
+    restarted service rejoins it; None when nobody holds one."""
+    held = request_all(session, protocol.key_episode(robot), protocol.Ask(), protocol.Episode,
+                       timeout)
+    return max(held, key=lambda e: e.stamp) if held else None
+
+
+def recover_goal(session: zenoh.Session, robot: str, timeout: float = 1.0) -> protocol.Goal | None:
+    """The goal as the services holding it answer on ``goal`` (newest stamp); None if nobody."""
+    held = request_all(session, protocol.key_goal(robot), protocol.Ask(), protocol.Goal, timeout)
+    return max(held, key=lambda g: g.stamp) if held else None
+
+
 class RemoteError(RuntimeError):
     """A queryable answered ``reply_err``."""
+
+
+def serve_until(stop: StopFlag, threads=()) -> None:
+    """Block until SIGINT/SIGTERM while telling systemd the service is up and alive (READY=1,
+    then watchdog pings while ``threads`` live: aifnav.sdnotify)."""
+    dog = sdnotify.Watchdog(threads).start()
+    try:
+        stop.wait()
+    finally:
+        dog.stop()
 
 
 class StopFlag:
@@ -180,6 +306,9 @@ def run_router(conf: zenoh.Config, stop: StopFlag) -> None:
     """A zenoh router in this Python process (no zenohd binary needed)."""
     conf.insert_json5("mode", '"router"')
     with open_session(conf) as session:
-        log.info("zenoh router %s up", session.info.zid())
-        stop.wait()
+        log.info("zenoh router %s up on %s%s", session.info.zid(),
+                 _json(conf, "listen/endpoints"),
+                 " with access control" if (_json(conf, "access_control") or {}).get("enabled")
+                 else "")
+        serve_until(stop)
     log.info("router stopped")

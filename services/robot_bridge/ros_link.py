@@ -38,7 +38,9 @@ class Ros2DdsLink:
     def __init__(self, session: zenoh.Session, handlers: dict[str, Handler], cmd_topic: str,
                  namespace: str = "") -> None:
         self.cmd_key = protocol.ros_key(cmd_topic, namespace)
-        self._pub = session.declare_publisher(self.cmd_key)
+        # a stop must not queue behind anything else on the link
+        self._pub = session.declare_publisher(self.cmd_key, priority=zenoh.Priority.REAL_TIME,
+                                              express=True)
         self._subs = [session.declare_subscriber(protocol.ros_key(topic, namespace), handler)
                       for topic, handler in handlers.items()]
 
