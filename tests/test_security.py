@@ -217,7 +217,11 @@ def test_router_cli_honours_its_config_and_refuses_missing_certificates(tmp_path
         assert "7447" not in out  # not the plain-TCP default it used to put in its place
     finally:
         proc.terminate()
-        proc.wait(5)
+        try:
+            proc.wait(20)  # a loaded machine can take a while to close the TLS listener
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
     conf["transport"]["link"]["tls"]["listen_certificate"] = str(tmp_path / "absent.pem")
     bad = tmp_path / "bad.json5"
     bad.write_text(json.dumps(conf))

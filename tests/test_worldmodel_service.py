@@ -98,5 +98,10 @@ def test_bad_requests_are_answered_with_errors_and_the_service_keeps_serving(wm_
     b.put(protocol.key_goal("r2"), protocol.Goal(image=protocol.Image.from_array(
         _rgb(3), "png")).encode())
     b.put(protocol.key_obs("r2"), _obs(0, robot="r2").encode())
-    assert _efe(b, robot="r2", min_belief_step=0).belief_step == 0
+    # r2 never had an episode, so the service answers at once (from the prior while the
+    # observation is still in flight): ask until the belief has taken it
+    deadline = time.monotonic() + 15.0
+    while (step := _efe(b, robot="r2", min_belief_step=0).belief_step) != 0:
+        assert step == -1 and time.monotonic() < deadline
+        time.sleep(0.1)
     assert svc.thread.is_alive()
