@@ -163,3 +163,18 @@ def test_overshoot_prior_grad_decides_whether_open_loop_terms_reach_the_prior(pr
                          if p.grad is not None)
     assert (prior_grad_sum > 0) == prior_grad
     assert model.f_l.lin.weight.grad[:, -2:].abs().sum() > 0  # the transition learns either way
+
+
+@pytest.mark.parametrize("name", ["mtrssm-norm-head", "mtrssm-overshoot"])
+def test_committed_option_checkpoints_load_and_can_resume(name):
+    from pathlib import Path
+
+    from aifnav.models.checkpoint import load_optimizer
+
+    path = Path(__file__).resolve().parent.parent / "models" / name
+    model = load_world_model(path)
+    assert model.cfg.action_norm and model.cfg.extrinsic_source == "head"
+    assert model.cfg.overshoot == (16 if name == "mtrssm-overshoot" else 0)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3, eps=1e-6)
+    load_optimizer(path, opt)  # the state a later session resumes from
+    assert len(opt.state) == len(list(model.parameters()))

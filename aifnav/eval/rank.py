@@ -323,7 +323,7 @@ def save_strip(path: Path, strips, name: str, steps=(1, 4, 8, 16, 32, 64)) -> No
                 ax.set_ylabel(f"pose {k}\n{label}\n{src}", fontsize=5)
     fig.suptitle(f"{name}: rendered vs imagined under two commands", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=80)  # 6 × 16 panels of 60×80 frames: more dpi only adds bytes
     plt.close(fig)
 
 
