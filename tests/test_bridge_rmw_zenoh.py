@@ -17,6 +17,7 @@ import pytest
 import xxhash
 import zenoh
 import zenoh.ext as zx
+from conftest import Heartbeats
 
 from aifnav import protocol, ros_msgs, transport
 from services.robot_bridge.ros2 import Ros2Backend
@@ -175,8 +176,9 @@ def test_observations_flow_and_a_plan_becomes_twists_on_the_exact_key(net):
     assert obs[-1].odom.x > 0 and abs(obs[-1].odom.yaw - 0.2) < 1e-6
     assert bridge.pub_cmd.cmd_key == f"0/cmd_vel/{TWIST}/{TWIST_HASH}" == bot.cmd_key
     t0 = time.monotonic()
-    user.put(protocol.key_plan(), _plan(0.2, -0.5, steps=5))  # 1 s of plan
-    time.sleep(1.8)
+    with Heartbeats(user, episode=0):  # the selector's dead-man heartbeat keeps the plan alive
+        user.put(protocol.key_plan(), _plan(0.2, -0.5, steps=5))  # 1 s of plan
+        time.sleep(1.8)
     cmds = bot.commands_since(t0)
     moving = [c for c in cmds if c[1] == pytest.approx(0.2) and c[2] == pytest.approx(-0.5)]
     assert len(moving) >= 10, cmds
@@ -231,8 +233,9 @@ def test_cmd_vel_moves_to_the_type_hash_the_robot_declares(net):
     time.sleep(0.5)
     assert bridge.pub_cmd.cmd_key == f"0/cmd_vel/{TWIST}/{other}"
     t0 = time.monotonic()
-    user.put(protocol.key_plan(), _plan(0.1, 0.3, steps=3))
-    time.sleep(0.9)
+    with Heartbeats(user, episode=0):
+        user.put(protocol.key_plan(), _plan(0.1, 0.3, steps=3))
+        time.sleep(0.9)
     moving = [c for c in bot.commands_since(t0) if c[1] == pytest.approx(0.1)]
     assert len(moving) >= 5
     mp = [t for t in bot.bridge_tokens() if t[5] == "MP"]
@@ -254,8 +257,9 @@ def test_humble_namespace_and_domain(net):
         time.sleep(0.5)
         assert obs and obs[-1].odom.x == pytest.approx(1.5)
         t0 = time.monotonic()
-        user.put(protocol.key_plan(), _plan(0.15, 0.0, steps=2))
-        time.sleep(0.7)
+        with Heartbeats(user, episode=0):
+            user.put(protocol.key_plan(), _plan(0.15, 0.0, steps=2))
+            time.sleep(0.7)
         assert any(c[1] == pytest.approx(0.15) for c in bot.commands_since(t0))
         (node,) = [t for t in bot.bridge_tokens() if t[5] == "NN"]
         assert node[1] == "7" and node[7] == "%tb4"
