@@ -41,7 +41,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.stats import spearmanr
 from tqdm import tqdm
 
 from aifnav.atomic import write_atomic
@@ -49,7 +48,7 @@ from aifnav.data.dataset import resize
 from aifnav.models.checkpoint import load_feature, load_policy, load_world_model
 from aifnav.models.efe import combine
 from aifnav.models.worldmodel.belief import sample_st
-from aifnav.models.worldmodel.feature import feature_mse
+from aifnav.models.worldmodel.feature import feature_mse, spearman
 from aifnav.models.worldmodel.imagine import draw_noise, efe_terms
 from aifnav.sim import patterns
 from aifnav.sim.geodesic import GoalDistance
@@ -147,7 +146,6 @@ def sample_states(policy, args, hw=(60, 80)) -> list[State]:
             goal_frame=resize(room.render(goal_pose), hw), candidates=cand.astype(np.float32),
             cand_frames=np.stack(frames), cand_progress=np.asarray(progress),
             cand_collisions=np.asarray(hits), cmd_frames=np.stack(cmds)))
-        room.reset(pose)  # leave the room where the next warm-up draws from
     room.close()
     return states
 
@@ -209,14 +207,6 @@ def rendered_terms(model, feature, belief, state: State, goal_f: torch.Tensor, s
         b, st = model.observe(b, acts[:, k], frames[:, k], gen)
         kls.append(st["kl_l"])
     return torch.stack(kls, 1).mean(1).numpy(), ext.numpy()
-
-
-def spearman(a, b) -> float:
-    """Spearman's ρ with average ranks for ties; NaN when either side is constant."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if np.ptp(a) < 1e-12 or np.ptp(b) < 1e-12:
-        return float("nan")
-    return float(spearmanr(a, b).statistic)
 
 
 def evaluate_model(model, feature, states: list[State], args) -> tuple[dict, list]:

@@ -114,7 +114,7 @@ def training_actions(ds, source: str):
     """The (N, 2) actions the transition is trained on: commands, or odometry's achieved motion."""
     if source == "command":
         return ds.actions
-    return achieved_actions(ds.odom, ds.episodes, ds.actions, ds.meta.get("dt", 0.2))
+    return achieved_actions(ds.odom, ds.episodes, ds.actions, ds.meta.get("dt", presets.DT))
 
 
 def frame_features(feature_ckpt, frames, batch: int = 512):

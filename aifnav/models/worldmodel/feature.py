@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.stats import rankdata
 from torch import nn
 
 from aifnav.models.worldmodel.config import FeatureConfig
@@ -59,7 +60,9 @@ def odom_distance(oa: np.ndarray, ob: np.ndarray, heading_m_per_rad: float) -> n
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman rank correlation (ranks by argsort; ties broken by order, fine for floats)."""
-    ra = np.empty(len(a)); ra[np.argsort(a)] = np.arange(len(a))  # noqa: E702
-    rb = np.empty(len(b)); rb[np.argsort(b)] = np.arange(len(b))  # noqa: E702
-    return float(np.corrcoef(ra, rb)[0, 1])
+    """Spearman rank correlation with average ranks for ties (8 candidates of a decision that
+    are all blocked share one progress); NaN when either side is constant."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if np.ptp(a) < 1e-12 or np.ptp(b) < 1e-12:
+        return float("nan")
+    return float(np.corrcoef(rankdata(a), rankdata(b))[0, 1])
