@@ -23,6 +23,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("sim", "map"): ("aifnav.sim.commands", "draw the top-down map with the nine patterns"),
     ("collect",): ("aifnav.data.collect", "record roaming tele-operation in the simulated room"),
     ("data", "import-bag"): ("aifnav.data.bag", "import a TurtleBot 4 rosbag2 (sqlite3/MCAP)"),
+    ("data", "stride"): ("aifnav.data.stride", "a dataset at every k-th step (step_stride)"),
     ("data", "show"): ("aifnav.data.show", "summarise a dataset, write contact sheet + coverage"),
     ("serve", "bridge"): ("services.robot_bridge.service", "robot bridge (sim or ROS 2)"),
     ("serve", "policy"): ("services.policy.service", "candidate proposals (diffusion/gsp/cem)"),

@@ -161,6 +161,11 @@ def run(args: argparse.Namespace) -> int:
                          f"(--set feature_checkpoint=models/feature), got None")
 
     ds = Dataset.open(args.data)
+    data_stride = int(ds.meta.get("stride", {}).get("k", 1))
+    if data_stride != cfg.step_stride:
+        raise ValueError(f"step_stride={cfg.step_stride} needs data strided by the same k "
+                         f"(aifnav data stride --k {cfg.step_stride}); {args.data} has stride "
+                         f"{data_stride}")
     frames, actions = ds.frames(cfg.image_hw), training_actions(ds, tcfg.action_source)
     features = frame_features(tcfg.feature_checkpoint, frames) if cfg.feature_head else None
     train_eps, val_eps = split_episodes(ds, tcfg.held_out)

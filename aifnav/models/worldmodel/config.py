@@ -91,6 +91,9 @@ class WorldModelConfig(_Strict):
     feature_head: int = Field(default=0, ge=0)  # out dim of a head predicting f(o_t); 0 = none
     feature_weight: float = Field(default=1.0, ge=0.0)
     extrinsic_source: Literal["decoded", "head"] = "decoded"  # f(decoder(z)) or head(z)
+    # control steps (DT each) per model step; trained on `aifnav data stride --k` data
+    # (aifnav/data/stride.py); the paper steps at the data rate (1)
+    step_stride: int = Field(default=1, ge=1)
 
     @model_validator(mode="after")
     def _check(self):
