@@ -75,3 +75,17 @@ def test_entry_keys_and_bounds(states, tmp_path):
     assert (tmp_path / "strip.png").stat().st_size > 1000
     text = rank.table({"tiny": entry}, args())
     assert "| tiny |" in text and "8 steps" in text
+
+
+def test_a_strided_model_is_scored_on_the_same_control_steps(states):
+    """A model stepping every 4 control steps imagines 8 steps as 2 and reads every 4th
+    rendered frame; its entry has the same keys and horizons as any other model's."""
+    torch.manual_seed(1)
+    model = build_world_model(world_model_config("mtrssm", "tiny", step_stride=4)).eval()
+    _, feature = tiny_models(zero_actions=False)
+    frames = rank.imagine_frames(model, model.initial(1), torch.zeros(2, 8, 2), 0)
+    assert frames.shape[:2] == (2, 8)
+    assert torch.equal(frames[:, 0], frames[:, 3]) and torch.equal(frames[:, 4], frames[:, 7])
+    entry, _ = rank.evaluate_model(model, feature, states, args())
+    assert set(entry["action_sensitivity"]) == {"8"} and entry["action_sensitivity"]["8"] > 0
+    assert np.isfinite(entry["progress_m"]["efe"])

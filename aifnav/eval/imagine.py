@@ -36,6 +36,7 @@ from aifnav.data.dataset import Dataset
 from aifnav.data.windows import split_episodes
 from aifnav.models import checkpoint
 from aifnav.models.worldmodel.registry import core_parameters, count_parameters
+from aifnav.models.worldmodel.stride import stride_of
 from aifnav.train.worldmodel import load_batch
 
 log = logging.getLogger(__name__)
@@ -70,6 +71,8 @@ def rollout(model, frames, actions, starts, observe: int, imagine: int, seed: in
     length = observe + imagine
     images, acts = load_batch(frames, actions, [(s, s + length) for s in starts])
     g = torch.Generator().manual_seed(seed)
+    if stride_of(model) > 1:
+        return _rollout_strided(model, images, acts, observe, g, swap_higher)
     out = []
     with torch.no_grad():
         b = model.initial(len(starts))
@@ -83,6 +86,36 @@ def rollout(model, frames, actions, starts, observe: int, imagine: int, seed: in
                                    u_h=b.u_h.roll(1, 0))
             out.append(model.decode(b).clamp(0, 1))
     pred = torch.stack(out, 1).permute(0, 1, 3, 4, 2).numpy()
+    real = images.permute(0, 1, 3, 4, 2).numpy()
+    return real.astype(np.float64), pred.astype(np.float64)
+
+
+def _rollout_strided(model, images, acts, observe: int, g, swap_higher: bool):
+    """:func:`rollout` for a model with ``step_stride`` k > 1, scored on the same control-rate
+    frames as every other model. Model step j sits at control step first + jk, aligned so that
+    the last observed frame is folded in (first = (observe − 1) mod k), its action the mean of the
+    k recorded actions before it; control step t is scored against the model step of the chunk
+    that holds it, j = ⌈(t − first) / k⌉ (as ``stride.to_control_steps`` does for EFE)."""
+    k = stride_of(model)
+    length = images.shape[1]
+    first = (observe - 1) % k
+    times = list(range(first, length + k - 1, k))
+    decoded = []
+    with torch.no_grad():
+        b = model.initial(images.shape[0])
+        for j, t in enumerate(times):
+            a = torch.zeros_like(acts[:, 0]) if j == 0 else acts[:, t - k + 1:t + 1].mean(1)
+            if t < observe:
+                b, _ = model.observe(b, a, images[:, t], g)
+            else:
+                b = model.imagine(b, a, g)
+                if swap_higher:
+                    b = b._replace(d_h=b.d_h.roll(1, 0), s_h=b.s_h.roll(1, 0),
+                                   u_h=b.u_h.roll(1, 0))
+            decoded.append(model.decode(b).clamp(0, 1))
+    steps = np.arange(length)
+    idx = np.clip(-(-(steps - first) // k), 0, None)  # ⌈(t − first) / k⌉, 0 before the first
+    pred = torch.stack(decoded, 1)[:, idx].permute(0, 1, 3, 4, 2).numpy()
     real = images.permute(0, 1, 3, 4, 2).numpy()
     return real.astype(np.float64), pred.astype(np.float64)
 
@@ -146,6 +179,7 @@ def states_over(model, frames, actions, episodes, seed: int):
     """Posterior d^h, d^l and embeddings e(o) over whole episodes (batch 1 each, in order)."""
 
     g = torch.Generator().manual_seed(seed)
+    stride = stride_of(model)
     dh, dl, emb = [], [], []
     with torch.no_grad():
         for s0, e0 in episodes:
@@ -155,9 +189,11 @@ def states_over(model, frames, actions, episodes, seed: int):
                 img = torch.from_numpy(np.array(frames[c:e1])).permute(0, 3, 1, 2).float() / 255
                 e = model.encode(img)
                 for k in range(e1 - c):
-                    a = torch.zeros(1, 2) if c + k == s0 else torch.from_numpy(
-                        actions[c + k - 1][None].copy())
-                    b, _ = model.observe(b, a, e[k:k + 1], g)
+                    t = c + k - s0
+                    if t % stride == 0:  # a strided model folds every k-th frame, holds between
+                        a = torch.zeros(1, 2) if t == 0 else torch.from_numpy(
+                            actions[c + k - stride:c + k].mean(0, keepdims=True))
+                        b, _ = model.observe(b, a, e[k:k + 1], g)
                     dh.append(b.d_h[0].numpy())
                     dl.append(b.d_l[0].numpy())
                 emb.append(e.numpy())

@@ -50,6 +50,7 @@ from aifnav.models.efe import combine
 from aifnav.models.worldmodel.belief import sample_st
 from aifnav.models.worldmodel.feature import feature_mse, spearman
 from aifnav.models.worldmodel.imagine import draw_noise, efe_terms
+from aifnav.models.worldmodel.stride import chunk_actions, stride_of, to_control_steps
 from aifnav.sim import patterns
 from aifnav.sim.geodesic import GoalDistance
 from aifnav.sim.room import Room
@@ -161,23 +162,30 @@ def to_tensor(frames: np.ndarray) -> torch.Tensor:
 
 @torch.no_grad()
 def warm_belief(model, state: State, seed: int):
-    """The posterior after filtering the warm-up frames, a_{-1} = 0."""
+    """The posterior after filtering the warm-up frames, a_{-1} = 0. A strided model (k > 1)
+    filters every k-th frame, aligned so that the decision frame is the last one folded in, with
+    the mean of the k actions between two folded frames."""
     gen = torch.Generator().manual_seed(seed)
+    k = stride_of(model)
     belief = model.initial(1)
     imgs = to_tensor(state.warm_frames)
+    acts = torch.from_numpy(state.warm_actions)
     prev = torch.zeros(1, 2)
-    for t in range(len(imgs)):
+    for t in range((len(imgs) - 1) % k, len(imgs), k):
         belief, _ = model.observe(belief, prev, imgs[t:t + 1], gen)
-        if t < len(state.warm_actions):
-            prev = torch.from_numpy(state.warm_actions[t:t + 1])
+        if t + k <= len(acts):
+            prev = acts[t:t + k].mean(0, keepdim=True)
     return belief
 
 
 @torch.no_grad()
 def imagine_frames(model, belief, actions: torch.Tensor, seed: int) -> torch.Tensor:
     """One open-loop rollout per row of ``actions`` (C, T, 2), all with the same sampling noise:
-    decoded frames (C, T, 3, H, W)."""
+    decoded frames (C, T, 3, H, W). A strided model imagines T / k steps; control step s shows
+    the imagined frame of the chunk that holds it (``stride.to_control_steps``)."""
 
+    steps, stride = actions.shape[1], stride_of(model)
+    actions = chunk_actions(actions, stride)
     c, t = actions.shape[:2]
     gen = torch.Generator().manual_seed(seed)
     noise = draw_noise(model, t, 1, 1, gen)
@@ -188,23 +196,25 @@ def imagine_frames(model, belief, actions: torch.Tensor, seed: int) -> torch.Ten
         pred, prior_l, _ = model.predict(b, actions[:, k], noise_h=u_h)
         b = pred._replace(s_l=sample_st(prior_l, noise.prior[k, 0, 0].view(1, -1).expand(c, -1)))
         out.append(model.decode(b).clamp(0.0, 1.0))
-    return torch.stack(out, 1)
+    return to_control_steps(torch.stack(out, 1), stride, steps)
 
 
 @torch.no_grad()
 def rendered_terms(model, feature, belief, state: State, goal_f: torch.Tensor, seed: int):
     """The EFE terms on the rendered frames: extrinsic MSE(f(o_τ), f(o_g)) and epistemic
-    KL[q ‖ p] while filtering them with the candidate actions. Two (C,) arrays (means over τ)."""
+    KL[q ‖ p] while filtering them with the candidate actions. Two (C,) arrays (means over τ).
+    A strided model filters every k-th rendered frame with the chunk means of the actions."""
 
     c, t = state.candidates.shape[:2]
     frames = to_tensor(state.cand_frames)  # (C, T, 3, H, W)
     ext = feature_mse(feature(frames.flatten(0, 1)), goal_f.view(1, -1)).view(c, t).mean(1)
     gen = torch.Generator().manual_seed(seed)
+    stride = stride_of(model)
     b = belief.repeat(c)
-    acts = torch.from_numpy(state.candidates)
+    acts = chunk_actions(torch.from_numpy(state.candidates), stride)
     kls = []
-    for k in range(t):
-        b, st = model.observe(b, acts[:, k], frames[:, k], gen)
+    for k in range(t // stride):
+        b, st = model.observe(b, acts[:, k], frames[:, (k + 1) * stride - 1], gen)
         kls.append(st["kl_l"])
     return torch.stack(kls, 1).mean(1).numpy(), ext.numpy()
 
@@ -242,9 +252,11 @@ def evaluate_model(model, feature, states: list[State], args) -> tuple[dict, lis
             strips.append((real, imag))
         goal_f = feature(to_tensor(st.goal_frame)[None])[0]
         gen = torch.Generator().manual_seed(seed)
-        epi, ext = efe_terms(model, feature, belief, torch.from_numpy(st.candidates), goal_f,
+        stride = stride_of(model)
+        epi, ext = efe_terms(model, feature, belief,
+                             chunk_actions(torch.from_numpy(st.candidates), stride), goal_f,
                              args.M, args.N, generator=gen)
-        epi, ext = epi.numpy(), ext.numpy()
+        epi, ext = (to_control_steps(x, stride, args.horizon).numpy() for x in (epi, ext))
         r_epi, r_ext = rendered_terms(model, feature, belief, st, goal_f, seed)
         g = combine(epi, ext, args.n, "full")
         prog = st.cand_progress

@@ -16,6 +16,13 @@ from aifnav.data.dataset import resize
 from aifnav.models.checkpoint import load_feature, load_world_model
 from aifnav.models.worldmodel.belief import Belief
 from aifnav.models.worldmodel.imagine import efe_terms
+from aifnav.models.worldmodel.stride import (
+    StridedBelief,
+    chunk_actions,
+    observe_strided,
+    stride_of,
+    to_control_steps,
+)
 
 
 def image_tensor(rgb: np.ndarray, hw: tuple[int, int] = presets.WORLD_MODEL_HW,
@@ -45,6 +52,7 @@ class Engine:
         self.device = device
         self.kind = model.cfg.kind
         self.hw = tuple(model.cfg.image_hw)
+        self.stride = stride_of(model)  # control steps per model step (stride.py)
 
     @classmethod
     def load(cls, checkpoint: str | Path, feature: str | Path, device: str = "auto",
@@ -57,15 +65,23 @@ class Engine:
     def _image(self, rgb: np.ndarray) -> torch.Tensor:
         return image_tensor(rgb, self.hw, self.device)
 
-    def initial(self) -> Belief:
-        return self.model.initial(1)
+    def initial(self) -> Belief | StridedBelief:
+        """The prior belief; a strided model's comes with its (empty) pending actions."""
+        belief = self.model.initial(1)
+        return belief if self.stride == 1 else StridedBelief(belief)
 
     @torch.no_grad()
-    def observe(self, belief: Belief, action_prev, rgb: np.ndarray) -> Belief:
-        """Fold o_t (with a_{t-1}) into the belief: the posterior filtering step."""
+    def observe(self, belief: Belief | StridedBelief, action_prev, rgb: np.ndarray
+                ) -> Belief | StridedBelief:
+        """Fold o_t (with a_{t-1}) into the belief: the posterior filtering step (a strided
+        model folds every ``stride``-th observation, with the mean of the actions between)."""
+        def fold(b, a, image):
+            return self.model.observe(b, a, image)[0]
+
+        if self.stride > 1:
+            return observe_strided(self.model, belief, action_prev, self._image(rgb), fold)
         a = torch.tensor([action_prev], dtype=torch.float32, device=self.device)  # (1, 2)
-        belief, _ = self.model.observe(belief, a, self._image(rgb))
-        return belief
+        return fold(belief, a, self._image(rgb))
 
     @torch.no_grad()
     def feature(self, rgb: np.ndarray) -> torch.Tensor:
@@ -78,6 +94,13 @@ class Engine:
         gen = torch.Generator(device=self.device)
         gen.manual_seed(int(seed) if seed is not None else int(torch.seed() % 2**63))
         cand = torch.as_tensor(candidates, dtype=torch.float32, device=self.device)
+        lead = 0
+        if self.stride > 1:  # imagine the executed-but-unfolded actions first, then the chunks
+            pending = belief.lead(self.device)
+            lead, belief = len(pending), belief.belief
+            cand = chunk_actions(cand, self.stride, pending)
         epi, ext = efe_terms(self.model, self.feature_net, belief, cand, goal_feature, M, N,
                              generator=gen)
+        steps = candidates.shape[1]
+        epi, ext = (to_control_steps(x, self.stride, steps, lead) for x in (epi, ext))
         return epi.cpu().numpy(), ext.cpu().numpy()
