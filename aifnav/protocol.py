@@ -447,13 +447,26 @@ class EfeRequest(Message):
     # decision is never made on a belief that lags the robot (-1: answer at once).
     min_belief_step: int = -1
     episode: int | None = None  # when set, the belief must belong to this episode
+    # (P, 2) actions the robot executes before the candidates start (the rest of the running
+    # plan, a_s … with s = min_belief_step): imagined first, not scored, so a decision made while
+    # a plan runs is scored from where that plan will leave the robot. The world model skips
+    # those its belief has already folded in.
+    prefix: NDArray | None = None
 
     def model_post_init(self, __context: Any) -> None:
         self.candidates = _check_shape("candidates", self.candidates, (None, None, 2))
         _check_candidates("candidates", self.candidates, MAX_T_F)
         n, t_f = self.candidates.shape[:2]
-        _cap("candidates", n * t_f * self.M * self.N, MAX_EFE_ROLLOUT_STEPS,
-             f"rollout steps {n} x T_F {t_f} x M {self.M} x N {self.N} =")
+        p = 0
+        if self.prefix is not None:
+            self.prefix = _check_shape("prefix", self.prefix, (None, 2))
+            p = len(self.prefix)
+            _cap("prefix", p, MAX_T_F, "steps")
+            if p and self.min_belief_step < 0:
+                raise ValueError(f"prefix needs min_belief_step (the step its first action "
+                                 f"follows), got {self.min_belief_step}")
+        _cap("candidates", n * (p + t_f) * self.M * self.N, MAX_EFE_ROLLOUT_STEPS,
+             f"rollout steps {n} x (prefix {p} + T_F {t_f}) x M {self.M} x N {self.N} =")
 
 
 class EfeReply(Message):

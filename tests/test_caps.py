@@ -163,8 +163,8 @@ def test_world_model_worker_survives_a_reply_it_cannot_build(zenoh_pair):
     engine = _engine()
     real = engine.efe
 
-    def overflowing(belief, candidates, goal, M, N, seed):
-        epi, ext = real(belief, candidates, goal, M, N, seed)
+    def overflowing(belief, candidates, goal, M, N, seed, prefix=None):
+        epi, ext = real(belief, candidates, goal, M, N, seed, prefix)
         return (epi * np.inf, ext) if seed == 666 else (epi, ext)
 
     engine.efe = overflowing

@@ -119,3 +119,39 @@ def test_table1_scores_a_strided_model_on_every_control_step(tmp_path):
     np.testing.assert_array_equal(pred[:, 0], pred[:, 1])
     np.testing.assert_array_equal(pred[:, 2], pred[:, 5])
     assert not np.array_equal(pred[:, 5], pred[:, 6])
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_a_prefix_is_imagined_first_and_not_scored(k):
+    """EFE of candidates after a prefix (the rest of a running plan) = EFE of prefix+candidate
+    sequences with the prefix's steps dropped; at k = 1 exactly the plain rollout's numbers."""
+    from worldmodel_util import tiny_engine
+
+    eng = tiny_engine() if k == 1 else tiny_strided(k)
+    rng = np.random.default_rng(1)
+    frame = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    b = eng.observe(eng.initial(), (0.0, 0.0), frame)
+    cand = rng.uniform(-0.1, 0.3, (3, 9, 2)).astype(np.float32)
+    prefix = rng.uniform(-0.1, 0.3, (4, 2)).astype(np.float32)
+    goal = eng.feature(frame)
+    epi, ext = eng.efe(b, cand, goal, 1, 2, seed=5, prefix=prefix)
+    assert epi.shape == (3, 9)
+    whole = np.concatenate([np.broadcast_to(prefix, (3, 4, 2)), cand], axis=1)
+    e2, x2 = eng.efe(b, whole, goal, 1, 2, seed=5)
+    np.testing.assert_allclose(epi, e2[:, 4:], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ext, x2[:, 4:], rtol=1e-5, atol=1e-6)
+
+
+def test_efe_request_prefix_is_validated():
+    from aifnav import protocol
+
+    cand = np.zeros((2, 8, 2), np.float32)
+    with pytest.raises(ValueError, match="prefix needs min_belief_step"):
+        protocol.EfeRequest(candidates=cand, prefix=np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="prefix must have shape"):
+        protocol.EfeRequest(candidates=cand, prefix=np.zeros((3, 3)), min_belief_step=4)
+    with pytest.raises(ValueError, match="prefix: steps 300 exceeds"):
+        protocol.EfeRequest(candidates=cand, prefix=np.zeros((300, 2)), min_belief_step=4)
+    req = protocol.EfeRequest(candidates=cand, prefix=np.ones((3, 2)), min_belief_step=4)
+    back = protocol.decode(protocol.EfeRequest, req.encode())
+    np.testing.assert_array_equal(back.prefix, np.ones((3, 2), np.float32))

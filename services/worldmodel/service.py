@@ -229,8 +229,12 @@ class WorldModelService:
             t0 = time.perf_counter()
             try:
                 goal_feature = state.goal_feature if goal is None else self.engine.feature(goal)
+                prefix = req.prefix
+                if prefix is not None:  # the belief may already hold some of its steps
+                    prefix = prefix[max(0, state.step - req.min_belief_step):]
                 epistemic, extrinsic = self.engine.efe(state.belief, req.candidates,
-                                                       goal_feature, req.M, req.N, req.seed)
+                                                       goal_feature, req.M, req.N, req.seed,
+                                                       prefix)
                 reply = protocol.EfeReply(epistemic=epistemic, extrinsic=extrinsic,
                                           world_model=self.kind, belief_step=state.step,
                                           infer_ms=(time.perf_counter() - t0) * 1e3)

@@ -88,19 +88,30 @@ class Engine:
         """f(o) of one camera frame. (D,)"""
         return self.feature_net(self._image(rgb))[0]
 
-    def efe(self, belief: Belief, candidates: np.ndarray, goal_feature: torch.Tensor,
-            M: int, N: int, seed: int | None) -> tuple[np.ndarray, np.ndarray]:
-        """Per-step epistemic and extrinsic terms of (n, T_F, 2) candidates → two (n, T_F)."""
+    def efe(self, belief, candidates: np.ndarray, goal_feature: torch.Tensor, M: int, N: int,
+            seed: int | None, prefix: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Per-step epistemic and extrinsic terms of (n, T_F, 2) candidates → two (n, T_F).
+
+        ``prefix`` (P, 2): actions executed before the candidates start (the rest of a running
+        plan); every candidate imagines them first, and their steps are not returned.
+        """
         gen = torch.Generator(device=self.device)
         gen.manual_seed(int(seed) if seed is not None else int(torch.seed() % 2**63))
         cand = torch.as_tensor(candidates, dtype=torch.float32, device=self.device)
-        lead = 0
+        n, steps = cand.shape[:2]
+        lead = torch.zeros(0, 2, device=self.device)
+        if prefix is not None and len(prefix):
+            lead = torch.as_tensor(prefix, dtype=torch.float32, device=self.device).view(-1, 2)
+        p = len(lead)
+        pending = 0
         if self.stride > 1:  # imagine the executed-but-unfolded actions first, then the chunks
-            pending = belief.lead(self.device)
-            lead, belief = len(pending), belief.belief
-            cand = chunk_actions(cand, self.stride, pending)
+            done = belief.lead(self.device)
+            pending, belief = len(done), belief.belief
+            cand = chunk_actions(cand, self.stride, torch.cat([done, lead]))
+        elif p:
+            cand = torch.cat([lead.expand(n, p, 2), cand], dim=1)
         epi, ext = efe_terms(self.model, self.feature_net, belief, cand, goal_feature, M, N,
                              generator=gen)
-        steps = candidates.shape[1]
-        epi, ext = (to_control_steps(x, self.stride, steps, lead) for x in (epi, ext))
+        epi, ext = (to_control_steps(x, self.stride, p + steps, pending)[:, p:]
+                    for x in (epi, ext))
         return epi.cpu().numpy(), ext.cpu().numpy()
