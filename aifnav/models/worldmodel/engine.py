@@ -43,12 +43,19 @@ def pick_device(device: str) -> torch.device:
 
 
 class Engine:
-    """A trained world model + feature encoder f on one device."""
+    """A trained world model + feature encoder f on one device.
+
+    ``channels_last`` (default) stores the convolution weights NHWC, so the decode → re-encode →
+    f chain of every imagined step runs in the layout oneDNN is fastest in (measured on this CPU:
+    decode + encode + f of 32 rollouts 34 → 20 ms; equal to NCHW within 1e-8,
+    ``benchmarks/decision.py``). Every call runs in ``torch.inference_mode``.
+    """
 
     def __init__(self, model: torch.nn.Module, feature: torch.nn.Module,
-                 device: torch.device) -> None:
-        self.model = model.to(device).eval()
-        self.feature_net = feature.to(device).eval()
+                 device: torch.device, channels_last: bool = True) -> None:
+        fmt = torch.channels_last if channels_last else torch.contiguous_format
+        self.model = model.to(device, memory_format=fmt).eval()
+        self.feature_net = feature.to(device, memory_format=fmt).eval()
         self.device = device
         self.kind = model.cfg.kind
         self.hw = tuple(model.cfg.image_hw)
@@ -70,7 +77,7 @@ class Engine:
         belief = self.model.initial(1)
         return belief if self.stride == 1 else StridedBelief(belief)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def observe(self, belief: Belief | StridedBelief, action_prev, rgb: np.ndarray
                 ) -> Belief | StridedBelief:
         """Fold o_t (with a_{t-1}) into the belief: the posterior filtering step (a strided
@@ -83,11 +90,12 @@ class Engine:
         a = torch.tensor([action_prev], dtype=torch.float32, device=self.device)  # (1, 2)
         return fold(belief, a, self._image(rgb))
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def feature(self, rgb: np.ndarray) -> torch.Tensor:
         """f(o) of one camera frame. (D,)"""
         return self.feature_net(self._image(rgb))[0]
 
+    @torch.inference_mode()
     def efe(self, belief, candidates: np.ndarray, goal_feature: torch.Tensor, M: int, N: int,
             seed: int | None, prefix: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Per-step epistemic and extrinsic terms of (n, T_F, 2) candidates → two (n, T_F).

@@ -1,0 +1,36 @@
+"""The engine's speed options change no number: channels-last weights and inference mode give the
+same beliefs and EFE terms as the plain NCHW path, on a committed checkpoint's real weights."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from aifnav.models.checkpoint import load_feature, load_world_model
+from aifnav.models.worldmodel.engine import Engine
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.parametrize("name", ["mtrssm", "mtrssm-norm-head"])
+def test_channels_last_engine_equals_nchw(name):
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (3, 240, 320, 3), dtype=np.uint8)
+    cand = rng.uniform(-0.1, 0.3, (4, 16, 2)).astype(np.float32)
+    out = []
+    for cl in (False, True):
+        eng = Engine(load_world_model(ROOT / "models" / name),
+                     load_feature(ROOT / "models" / "feature"), torch.device("cpu"),
+                     channels_last=cl)
+        torch.manual_seed(3)  # the posterior samples of observe come from the global RNG
+        b = eng.initial()
+        for k, fr in enumerate(frames):
+            b = eng.observe(b, (0.1 * k, -0.2), fr)
+        goal = eng.feature(frames[0])
+        out.append((b.d_l.clone(), *eng.efe(b, cand, goal, 2, 2, seed=7)))
+    torch.testing.assert_close(out[0][0], out[1][0], rtol=1e-5, atol=1e-6)
+    for a, b in zip(out[0][1:], out[1][1:], strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
