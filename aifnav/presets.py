@@ -38,6 +38,11 @@ HEARTBEAT_S = 0.1
 PLAN_LEASE_S = 0.3
 ZENOH_LEASE_MS = 300
 ZENOH_KEEP_ALIVE = 4
+# Once the lease has dropped a session, zenoh tries to reconnect at once, then after period_init_ms,
+# growing by period_increase_factor up to period_max_ms between tries. Zenoh's default (1 s growing
+# to 4 s) can leave a robot link that came back unused for up to 4 s, twice the 2 s in which plans
+# must resume (DESIGN §4); a try every 0.2 s against one router costs nothing.
+ZENOH_CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 200, "period_increase_factor": 2}
 
 C = TypeVar("C", bound=BaseModel)
 

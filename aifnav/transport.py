@@ -87,11 +87,15 @@ def make_config(
     """Build a ``zenoh.Config``: json5 file first, then each explicit setting over it.
 
     ``lease_ms`` replaces zenoh's default link lease (10 s) unless the file sets its own: the
-    dead-man (DESIGN §4) needs a frozen peer's liveliness gone in well under a second."""
+    dead-man (DESIGN §4) needs a frozen peer's liveliness gone in well under a second. Likewise
+    ``presets.ZENOH_CONNECT_RETRY`` replaces zenoh's reconnect back-off (up to 4 s between tries)
+    unless the file sets ``connect/retry``: plans resume within 2 s of a link coming back."""
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     if lease_ms is not None and conf.get_json("transport/link/tx/lease") == _ZENOH_DEFAULT_LEASE:
         conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
         conf.insert_json5("transport/link/tx/keep_alive", json.dumps(presets.ZENOH_KEEP_ALIVE))
+    if conf.get_json("connect/retry") == "null":
+        conf.insert_json5("connect/retry", json.dumps(presets.ZENOH_CONNECT_RETRY))
     if mode:
         conf.insert_json5("mode", json.dumps(mode))
     if connect:

@@ -1,3 +1,4 @@
+import json
 import os
 import shutil
 import signal
@@ -12,6 +13,8 @@ import pytest
 import zenoh
 from conftest import free_port
 
+from aifnav import presets, transport
+
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 
 
@@ -19,6 +22,66 @@ DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 def test_deploy_configs_are_valid_zenoh_configs(path):
     conf = zenoh.Config.from_file(str(path))
     assert conf.get_json("mode").strip('"') in ("peer", "client", "router")
+
+
+def _connects(path: Path) -> bool:
+    return bool(json.loads(zenoh.Config.from_file(str(path)).get_json("connect/endpoints")))
+
+
+CONNECTING = [p for p in sorted(DEPLOY.glob("*.json5")) if _connects(p)]
+
+
+def test_every_host_config_connects_somewhere():
+    names = {p.name for p in CONNECTING}
+    assert {"bridge-host.json5", "gpu-host.json5", "tls-bridge.json5", "tls-bridge-robot.json5",
+            "tls-selector.json5", "tls-worldmodel.json5", "tls-policy.json5",
+            "tls-operator.json5"} <= names
+
+
+@pytest.mark.parametrize("path", CONNECTING, ids=lambda p: p.name)
+def test_configs_that_connect_retry_every_0_2_s_at_most(path):
+    """After a link or router outage a session tries again at once, after 0.1 s, then every 0.2 s
+    (zenoh's default backs off to 4 s, twice the 2 s in which plans must resume)."""
+    retry = json.loads(zenoh.Config.from_file(str(path)).get_json("connect/retry"))
+    assert retry == presets.ZENOH_CONNECT_RETRY == {"period_init_ms": 100, "period_max_ms": 200,
+                                                    "period_increase_factor": 2}
+
+
+def test_make_config_bounds_the_retry_unless_the_file_sets_its_own(tmp_path):
+    conf = transport.make_config(connect=["tcp/127.0.0.1:7447"])
+    assert json.loads(conf.get_json("connect/retry")) == presets.ZENOH_CONNECT_RETRY
+    own = tmp_path / "own.json5"
+    own.write_text('{connect: {retry: {period_init_ms: 500, period_max_ms: 500}}}')
+    retry = json.loads(transport.make_config(config_file=str(own)).get_json("connect/retry"))
+    assert retry["period_init_ms"] == retry["period_max_ms"] == 500
+
+
+def test_a_client_is_back_within_0_5_s_of_its_router():
+    """The router gone for 1.5 s: the client's next try comes within 0.2 s of it being back,
+    where zenoh's default (tries 1 s, 3 s, 7 s after the loss) would wait 1.5 s more."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+
+    def router() -> zenoh.Session:
+        return zenoh.open(transport.make_config(mode="router", listen=[ep],
+                                                multicast_scouting=False))
+
+    r = router()
+    with zenoh.open(transport.make_config(mode="client", connect=[ep],
+                                          multicast_scouting=False)) as s:
+        r.close()
+        deadline = time.monotonic() + 5
+        while list(s.info.routers_zid()) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not list(s.info.routers_zid())
+        time.sleep(1.5)
+        r = router()
+        try:
+            up = time.monotonic()
+            while not list(s.info.routers_zid()) and time.monotonic() < up + 10:
+                time.sleep(0.01)
+            assert time.monotonic() - up < 0.5
+        finally:
+            r.close()
 
 
 UNITS = sorted((DEPLOY / "systemd").glob("*.service"))

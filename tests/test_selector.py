@@ -169,6 +169,26 @@ def test_missing_services_publish_no_plan_say_why_and_resume(net):
         sel.close()
 
 
+def test_a_service_that_comes_back_is_planned_with_at_once_not_after_retry_s(net):
+    """The link or a service back: its liveliness token wakes the waiting selector (plans must
+    resume within 2 s of it, issue 10), where a fixed retry_s sleep would hold them back."""
+    a, b, stand, plans = net
+    sel = Selector(a, SelectorConfig(retry_s=30.0)).start()
+    try:
+        time.sleep(0.3)
+        b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
+        _obs(b, 0)
+        _wait(lambda: "policy service not alive" in _report(b).reason)
+        time.sleep(0.2)  # asleep in its wait now
+        t0 = time.monotonic()
+        stand.start_policy()
+        stand.start_worldmodel()
+        _wait(lambda: plans, timeout=5.0)
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        sel.close()
+
+
 def test_episode_reset_clears_n_and_drops_old_observations(net):
     a, b, stand, plans = net
     sel = _started(a, b, stand)

@@ -329,8 +329,9 @@ class Selector:
                 if self.report.reason != why:
                     log.warning("no plan: %s", why)
                 self._set_report(status="waiting", reason=why)
-                self.stop.wait(self.cfg.retry_s)
-                self.wake.set()
+                # woken at once by the token or observation it waits for: a service (or the link)
+                # that comes back is planned with now, not up to retry_s later
+                self.wake.wait(self.cfg.retry_s)
                 continue
             try:
                 self.decide()
@@ -398,8 +399,9 @@ class Selector:
         with self.lock:
             self.report = self.report.model_copy(update={"n": n})
             self.history.append(self.report)
-        log.info("decision n=%d step=%d chose %d G=%s (%.0f ms)", n, cur.step, chosen,
-                 np.round(G, 3).tolist(), (t3 - t0) * 1e3)
+        log.info("decision n=%d step=%d chose %d G=%s (%.0f ms: propose %.0f, efe %.0f)", n,
+                 cur.step, chosen, np.round(G, 3).tolist(), (t3 - t0) * 1e3, (t1 - t0) * 1e3,
+                 (t2 - t1) * 1e3)
         return self.report
 
 
