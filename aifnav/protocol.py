@@ -476,10 +476,18 @@ class EfeReply(Message):
     world_model: str
     belief_step: int  # the last observation step folded into the belief (-1: none)
     infer_ms: float
+    # (n, T_F) expected surprise of the bump modality under the preference for not bumping
+    # (aifnav/models/worldmodel/bump.py); None from a world model without a bump head
+    bump: NDArray | None = None
 
     def model_post_init(self, __context: Any) -> None:
         self.epistemic = _check_shape("epistemic", self.epistemic, (None, None))
         self.extrinsic = _check_shape("extrinsic", self.extrinsic, (None, None))
+        if self.extrinsic.shape != self.epistemic.shape:
+            raise ValueError(f"extrinsic must have the shape of epistemic "
+                             f"{self.epistemic.shape}, got {self.extrinsic.shape}")
+        if self.bump is not None:
+            self.bump = _check_shape("bump", self.bump, self.epistemic.shape)
 
 
 class PlanReport(Message):
@@ -497,6 +505,7 @@ class PlanReport(Message):
     candidates: NDArray | None = None  # (n, 2 + T_F, 2)
     epistemic: NDArray | None = None  # (n, T_F)
     extrinsic: NDArray | None = None  # (n, T_F)
+    bump: NDArray | None = None  # (n, T_F) the bump modality's term, when it entered G
     G: NDArray | None = None  # (n,)
     chosen: int = -1
     policy_kind: str = ""

@@ -163,9 +163,9 @@ def test_world_model_worker_survives_a_reply_it_cannot_build(zenoh_pair):
     engine = _engine()
     real = engine.efe
 
-    def overflowing(belief, candidates, goal, M, N, seed, prefix=None):
-        epi, ext = real(belief, candidates, goal, M, N, seed, prefix)
-        return (epi * np.inf, ext) if seed == 666 else (epi, ext)
+    def overflowing(belief, candidates, goal, M, N, seed, prefix=None, with_bump=False):
+        epi, ext, bump = real(belief, candidates, goal, M, N, seed, prefix, with_bump=True)
+        return (epi * np.inf, ext, bump) if seed == 666 else (epi, ext, bump)
 
     engine.efe = overflowing
     svc = WorldModelService(a, engine, ["tb4"], engine.kind).start()

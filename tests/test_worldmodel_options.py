@@ -178,3 +178,73 @@ def test_committed_option_checkpoints_load_and_can_resume(name):
     opt = torch.optim.Adam(model.parameters(), lr=1e-3, eps=1e-6)
     load_optimizer(path, opt)  # the state a later session resumes from
     assert len(opt.state) == len(list(model.parameters()))
+
+
+def test_bump_head_learns_the_flag_and_its_term_prices_a_likely_bump():
+    """The bump head is trained by BCE on the flags, and the EFE term is the expected surprise
+    under the preference: a state the head thinks bumps costs −log ε, a safe one ≈ 0."""
+    import math
+
+    from aifnav.models import efe
+    from aifnav.models.worldmodel.bump import bump_surprise
+
+    torch.manual_seed(0)
+    model = build_world_model(world_model_config("mtrssm", "tiny", bump_head=True))
+    images = torch.rand(2, 6, 3, 60, 80)
+    acts = torch.zeros(2, 6, 2)
+    bumps = torch.tensor([[0, 1, 0, 1, 0, 1], [0, 0, 0, 0, 0, 0]], dtype=torch.float32)
+    loss, metrics, _ = model.loss(images, acts, model.initial(2), None, None, bumps)
+    assert metrics["bump"] > 0
+    loss.backward()
+    assert model.bump_head[0].weight.grad.abs().sum() > 0
+    b = model.initial(3)
+    with torch.no_grad():
+        model.bump_head[-1].bias.fill_(20.0)
+        high = bump_surprise(model, b)
+        model.bump_head[-1].bias.fill_(-20.0)
+        low = bump_surprise(model, b)
+    np.testing.assert_allclose(high.numpy(), -math.log(0.01), rtol=1e-4)
+    np.testing.assert_allclose(low.numpy(), -math.log1p(-0.01), rtol=1e-3)
+    # G: the bump term is added as it is, and not in the epistemic-only mode
+    epi, ext, bump = np.zeros((2, 4)), np.zeros((2, 4)), np.array([[0.0] * 4, [4.6] * 4])
+    assert efe.select(efe.combine(epi, ext, 10, "full", bump)) == 0
+    np.testing.assert_allclose(efe.combine(epi, ext, 10, "full", bump), [0.0, 4.6], rtol=1e-6)
+    np.testing.assert_allclose(efe.combine(epi, ext, 10, "only-epistemic", bump), [0.0, 0.0])
+
+
+def test_efe_terms_with_bump_and_a_model_without_the_head():
+    torch.manual_seed(0)
+    feature = FeatureEncoder(apply_preset(FeatureConfig(), FEATURE_PRESETS, "tiny")).eval()
+    cands = torch.rand(3, 5, 2)
+    for head in (False, True):
+        model = build_world_model(world_model_config("mtrssm", "tiny", bump_head=head)).eval()
+        goal = torch.zeros(feature(torch.rand(1, 3, 60, 80)).shape[1])
+        gen = torch.Generator().manual_seed(1)
+        epi, ext, bump = efe_terms(model, feature, model.initial(1), cands, goal, 1, 2,
+                                   generator=gen, with_bump=True)
+        gen = torch.Generator().manual_seed(1)
+        epi2, ext2 = efe_terms(model, feature, model.initial(1), cands, goal, 1, 2, generator=gen)
+        torch.testing.assert_close(epi, epi2)
+        torch.testing.assert_close(ext, ext2)
+        assert (bump is None) == (not head)
+        if head:
+            assert bump.shape == (3, 5) and (bump > 0).all()
+
+
+def test_train_cli_with_the_bump_head_from_another_checkpoint(tmp_path):
+    from aifnav.cli import main
+
+    data = make_dataset(tmp_path / "data", episodes=3, steps=48)
+    base = tmp_path / "base"
+    assert main(["train", "worldmodel", "--data", str(data), "--preset", "tiny",
+                 "--out", str(base)]) == 0
+    out = tmp_path / "bump"
+    assert main(["train", "worldmodel", "--data", str(data), "--preset", "tiny", "--out",
+                 str(out), "--set", "bump_head=true", "--set", f"init_checkpoint={base}"]) == 0
+    header = (out / "loss.csv").read_text().splitlines()[0].split(",")
+    rows = [r.split(",") for r in (out / "loss.csv").read_text().splitlines()[1:]]
+    assert all(r[header.index("bump")] for r in rows)
+    assert load_world_model(out).bump_head is not None
+    with pytest.raises(ValueError, match="do not fit this model"):
+        main(["train", "worldmodel", "--data", str(data), "--preset", "tiny", "--out",
+              str(tmp_path / "x"), "--set", "d_l=7", "--set", f"init_checkpoint={base}"])

@@ -5,6 +5,11 @@ over the T_F imagined steps; the world model returns the two terms already avera
 samples, per step. The precision 1/σ² = 0.08 + 2.92 / (1 + exp(−0.6 (n − 10))) grows with the
 inference iteration n (incremented every T_a steps), so epistemic value dominates early and
 extrinsic value late. Shared by the selector and the CEM baseline.
+
+Beyond the paper (an option of the world model, ``aifnav/models/worldmodel/bump.py``): a second
+modality, the bump, with its own preference. Its term, the expected surprise under that
+preference, is added to G as it is (it is an extrinsic term, but the precision above belongs to
+the Gaussian preference over f). Without it G is the paper's two-term EFE.
 """
 
 from __future__ import annotations
@@ -24,12 +29,14 @@ def precision(n: int | float) -> float:
     return PREC_MIN + (PREC_MAX - PREC_MIN) / (1.0 + math.exp(z)) if z < 700 else PREC_MIN
 
 
-def combine(epistemic: np.ndarray, extrinsic: np.ndarray, n: int, mode: str = "full") -> np.ndarray:
+def combine(epistemic: np.ndarray, extrinsic: np.ndarray, n: int, mode: str = "full",
+            bump: np.ndarray | None = None) -> np.ndarray:
     """epistemic, extrinsic (C, T) → G (C,); lower is better.
 
     ``full``: −mean_τ epistemic + (1/σ²) mean_τ extrinsic (eq. EFE_sample);
     ``only-extrinsic``: the extrinsic term alone (the paper's "Only Extrinsic" ablation);
     ``only-epistemic``: the epistemic term alone.
+    ``bump`` (C, T), when given: + mean_τ bump in the modes with extrinsic value.
     """
     ep = np.asarray(epistemic, np.float64)
     ex = np.asarray(extrinsic, np.float64)
@@ -46,6 +53,11 @@ def combine(epistemic: np.ndarray, extrinsic: np.ndarray, n: int, mode: str = "f
         g = extrinsic_term
     else:
         g = -epistemic_value
+    if bump is not None and mode != "only-epistemic":
+        b = np.asarray(bump, np.float64)
+        if b.shape != ep.shape:
+            raise ValueError(f"bump must be (C, T) like epistemic {ep.shape}, got {b.shape}")
+        g = g + b.mean(1)
     return g.astype(np.float32)
 
 

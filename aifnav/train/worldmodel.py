@@ -43,8 +43,8 @@ from aifnav.train.loop import TrainLoop, columns, saved_configs
 
 log = logging.getLogger(__name__)
 
-CSV_FIELDS = ["step", "loss", "recon_mse", "kl_l", "kl_h", "dl_pred", "feat", "os_kl", "os_mse",
-              "os_feat", "val_loss", "seconds"]
+CSV_FIELDS = ["step", "loss", "recon_mse", "kl_l", "kl_h", "dl_pred", "feat", "bump", "os_kl",
+              "os_mse", "os_feat", "os_bump", "val_loss", "seconds"]
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -63,10 +63,11 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 def extra_columns(cfg: WorldModelConfig) -> set[str]:
     """The loss columns the options of ``cfg`` add (``overshoot.py``)."""
-    cols = {"feat"} if cfg.feature_head else set()
+    cols = ({"feat"} if cfg.feature_head else set()) | ({"bump"} if cfg.bump_head else set())
     if cfg.overshoot:
         cols |= {"os_kl"} | ({"os_mse"} if cfg.overshoot_recon else set())
         cols |= {"os_feat"} if cfg.feature_head else set()
+        cols |= {"os_bump"} if cfg.bump_head else set()
     return cols
 
 
@@ -137,6 +138,30 @@ def feature_batch(features, spans):
     return torch.from_numpy(np.stack([features[s:e] for s, e in spans]))
 
 
+def bump_batch(collision, spans):
+    """(B, T) bump flags of the step into each frame, aligned like the previous actions
+    (0 at a span's first frame), or None."""
+    if collision is None:
+        return None
+    flags = np.stack([np.concatenate([[0.0], collision[s:e - 1]]) for s, e in spans])
+    return torch.from_numpy(flags.astype(np.float32))
+
+
+def init_from(model, path) -> None:
+    """Start from another checkpoint's weights: every tensor they share must match; tensors only
+    this model has (a head an option adds) keep their fresh initialisation."""
+    from aifnav.models.checkpoint import load_world_model
+
+    src = load_world_model(path).state_dict()
+    own = model.state_dict()
+    bad = [k for k, v in src.items() if k not in own or own[k].shape != v.shape]
+    if bad:
+        raise ValueError(f"init_checkpoint {path}: tensors {bad[:5]} do not fit this model")
+    model.load_state_dict(src, strict=False)
+    log.info("initialised from %s (%d of %d tensors; new: %s)", path, len(src), len(own),
+             sorted(set(own) - set(src)))
+
+
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -168,6 +193,7 @@ def run(args: argparse.Namespace) -> int:
                          f"{data_stride}")
     frames, actions = ds.frames(cfg.image_hw), training_actions(ds, tcfg.action_source)
     features = frame_features(tcfg.feature_checkpoint, frames) if cfg.feature_head else None
+    collision = ds.collision.astype(np.float32) if cfg.bump_head else None
     train_eps, val_eps = split_episodes(ds, tcfg.held_out)
     windows = WindowView(ds, windowing_for(tcfg.seq_len), train_eps)
     if len(windows) == 0:
@@ -178,6 +204,8 @@ def run(args: argparse.Namespace) -> int:
 
     torch.manual_seed(tcfg.seed)
     model = build_world_model(cfg).to(args.device)
+    if tcfg.init_checkpoint and not resume:
+        init_from(model, tcfg.init_checkpoint)
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, eps=1e-6)
     chunks = tcfg.seq_len // tcfg.tbptt
     meta = {"kind": cfg.kind, "preset": args.preset if not info else info.get("preset"),
@@ -186,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
     loop = TrainLoop(out, model, opt, meta, total=tcfg.updates, grad_clip=tcfg.grad_clip,
                      csv_fields=CSV_FIELDS, title=f"{cfg.kind} ({meta['preset']})",
                      panels=columns(["loss", "recon_mse", "kl_l", "kl_h", "val_loss",
-                                     *[k for k in ("feat", "os_kl", "os_mse")
+                                     *[k for k in ("feat", "bump", "os_kl", "os_mse")
                                        if k in extra_columns(cfg)]]),
                      desc=f"train {cfg.kind}", postfix=("loss", "recon_mse", "kl_l", "kl_h"))
     if resume:
@@ -204,6 +232,8 @@ def run(args: argparse.Namespace) -> int:
         images, acts = images.to(args.device), acts.to(args.device)
         feats = feature_batch(features, spans)
         feats = feats.to(args.device) if feats is not None else None
+        bumps = bump_batch(collision, spans)
+        bumps = bumps.to(args.device) if bumps is not None else None
         belief = model.initial(tcfg.batch_size)
         # latent sampling noise seeded per sub-window too, so a resumed run is the same run
         gen = torch.Generator(device=args.device).manual_seed(tcfg.seed * 1_000_003 + iteration)
@@ -214,7 +244,8 @@ def run(args: argparse.Namespace) -> int:
                 nonlocal belief
                 loss, metrics, belief = model.loss(
                     images[:, sl], acts[:, sl], belief, gen,
-                    feats[:, sl] if feats is not None else None)
+                    feats[:, sl] if feats is not None else None,
+                    bumps[:, sl] if bumps is not None else None)
                 return loss, metrics
 
             yield update
@@ -225,7 +256,8 @@ def run(args: argparse.Namespace) -> int:
     def end_round(last: bool) -> None:
         nonlocal last_ckpt
         if loop.step - last_ckpt >= tcfg.ckpt_every or last:
-            val = _val_loss(model, frames, actions, val_span, tcfg, args.device, features)
+            val = _val_loss(model, frames, actions, val_span, tcfg, args.device, features,
+                            collision)
             loop.rows[-1]["val_loss"] = f"{val:.4f}"
             loop.save(val_loss=val)
             last_ckpt = loop.step
@@ -244,10 +276,12 @@ def _val_spans(ds, episode: int, tcfg) -> list[tuple[int, int]]:
     return [(a, a + length) for a in starts if a + length <= e]
 
 
-def _val_loss(model, frames, actions, spans, tcfg, device, features=None) -> float:
+def _val_loss(model, frames, actions, spans, tcfg, device, features=None,
+              collision=None) -> float:
     model.eval()
     images, acts = load_batch(frames, actions, spans)
     feats = feature_batch(features, spans)
+    bumps = bump_batch(collision, spans)
     total, n = 0.0, 0
     gen = torch.Generator(device=device).manual_seed(tcfg.seed)
     with torch.no_grad():
@@ -255,8 +289,9 @@ def _val_loss(model, frames, actions, spans, tcfg, device, features=None) -> flo
         for c in range(0, images.shape[1], tcfg.tbptt):
             sl = slice(c, c + tcfg.tbptt)
             f = feats[:, sl].to(device) if feats is not None else None
+            hit = bumps[:, sl].to(device) if bumps is not None else None
             loss, _, belief = model.loss(images[:, sl].to(device), acts[:, sl].to(device), belief,
-                                         gen, f)
+                                         gen, f, hit)
             total, n = total + float(loss), n + 1
     model.train()
     return total / max(n, 1)

@@ -115,7 +115,7 @@ def efe_scorer(session, robot: str, M: int, N: int, timeout: float, mode: str = 
         if reply.epistemic.shape[0] != len(candidates):
             raise ValueError(f"EfeReply.epistemic must have {len(candidates)} rows, "
                              f"got {reply.epistemic.shape}")
-        return efe.combine(reply.epistemic, reply.extrinsic, n, mode)
+        return efe.combine(reply.epistemic, reply.extrinsic, n, mode, reply.bump)
 
     return score
 

@@ -56,6 +56,9 @@ class SelectorConfig(BaseModel):
     retry_s: float = 0.5
     heartbeat_s: float = presets.HEARTBEAT_S
     seed: int | None = None
+    # add the bump modality's term when the world model answers one (bump.py); False: the
+    # paper's two-term EFE whatever the model
+    bump_term: bool = True
 
 
 @dataclass
@@ -373,8 +376,9 @@ class Selector:
                                 min_belief_step=cur.step, episode=episode),
             protocol.EfeReply, self.cfg.efe_timeout)
         t2 = time.perf_counter()
-        # 3. Select: G = -epistemic + precision(n) * extrinsic, argmin.
-        G = efe.combine(terms.epistemic, terms.extrinsic, n, self.cfg.mode)
+        # 3. Select: G = -epistemic + precision(n) * extrinsic (+ bump), argmin.
+        G = efe.combine(terms.epistemic, terms.extrinsic, n, self.cfg.mode,
+                        terms.bump if self.cfg.bump_term else None)
         chosen = efe.select(G)
         actions = futures[chosen, : self.cfg.t_a]
         plan = protocol.Plan(plan_id=uuid.uuid4().hex[:12], episode=episode, actions=actions,
@@ -391,6 +395,7 @@ class Selector:
         self._set_report(
             status="ok", reason="", step=cur.step, precision=float(efe.precision(n)), plan=plan,
             candidates=proposal.candidates, epistemic=terms.epistemic, extrinsic=terms.extrinsic,
+            bump=terms.bump if self.cfg.bump_term else None,
             G=np.asarray(G, np.float32), chosen=chosen, policy_kind=proposal.policy_kind,
             world_model=terms.world_model,
             timings_ms={"propose": (t1 - t0) * 1e3, "efe": (t2 - t1) * 1e3,
@@ -415,6 +420,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overlap", type=int, default=0,
                         help="plan the next sequence when this many plan steps remain")
     parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--no-bump-term", dest="bump_term", action="store_false",
+                        help="the paper's two-term EFE even when the world model answers a bump "
+                             "term")
     parser.add_argument("--efe-timeout", type=float, default=60.0)
     parser.add_argument("--propose-timeout", type=float, default=20.0,
                         help="CEM proposes by querying the world model 10 times: give it minutes")
@@ -426,7 +434,8 @@ def run(args: argparse.Namespace) -> int:
     m, n = presets.EFE_SAMPLING[args.preset]
     cfg = SelectorConfig(robot=args.robot, mode=args.efe_mode, M=args.M or m, N=args.N or n,
                          num_candidates=args.candidates, overlap=args.overlap, seed=args.seed,
-                         efe_timeout=args.efe_timeout, propose_timeout=args.propose_timeout)
+                         efe_timeout=args.efe_timeout, propose_timeout=args.propose_timeout,
+                         bump_term=args.bump_term)
     stop = transport.StopFlag().install()
     with transport.open_session(transport.config_from_args(args)) as session:
         selector = Selector(session, cfg).start()

@@ -232,10 +232,10 @@ class WorldModelService:
                 prefix = req.prefix
                 if prefix is not None:  # the belief may already hold some of its steps
                     prefix = prefix[max(0, state.step - req.min_belief_step):]
-                epistemic, extrinsic = self.engine.efe(state.belief, req.candidates,
-                                                       goal_feature, req.M, req.N, req.seed,
-                                                       prefix)
-                reply = protocol.EfeReply(epistemic=epistemic, extrinsic=extrinsic,
+                epistemic, extrinsic, bump = self.engine.efe(
+                    state.belief, req.candidates, goal_feature, req.M, req.N, req.seed, prefix,
+                    with_bump=True)
+                reply = protocol.EfeReply(epistemic=epistemic, extrinsic=extrinsic, bump=bump,
                                           world_model=self.kind, belief_step=state.step,
                                           infer_ms=(time.perf_counter() - t0) * 1e3)
                 query.reply(query.key_expr, reply.encode())

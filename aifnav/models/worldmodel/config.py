@@ -94,6 +94,10 @@ class WorldModelConfig(_Strict):
     # control steps (DT each) per model step; trained on `aifnav data stride --k` data
     # (aifnav/data/stride.py); the paper steps at the data rate (1)
     step_stride: int = Field(default=1, ge=1)
+    # the bump as a second modality with a preference for not bumping (bump.py); off: the paper
+    bump_head: bool = False
+    bump_weight: float = Field(default=1.0, ge=0.0)
+    bump_preference: float = Field(default=0.01, gt=0.0, lt=1.0)  # p(bump | C)
 
     @model_validator(mode="after")
     def _check(self):
@@ -147,6 +151,8 @@ class WorldModelTrainConfig(_Strict):
     lr: float = Field(default=3e-4, gt=0)
     grad_clip: float = Field(default=100.0, gt=0)
     held_out: int = Field(default=1, ge=0)  # last episodes kept for evaluation
+    # start from this checkpoint's weights (tensors it lacks, e.g. a new head, start fresh)
+    init_checkpoint: str | None = None
     ckpt_every: int = Field(default=200, ge=1)  # updates, rounded up to a whole sub-window
     seed: int = 0
     # options beyond the paper: the transition's input is the command (paper) or the motion

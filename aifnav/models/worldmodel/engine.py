@@ -97,11 +97,13 @@ class Engine:
 
     @torch.inference_mode()
     def efe(self, belief, candidates: np.ndarray, goal_feature: torch.Tensor, M: int, N: int,
-            seed: int | None, prefix: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+            seed: int | None, prefix: np.ndarray | None = None, with_bump: bool = False
+            ) -> tuple[np.ndarray, ...]:
         """Per-step epistemic and extrinsic terms of (n, T_F, 2) candidates → two (n, T_F).
 
         ``prefix`` (P, 2): actions executed before the candidates start (the rest of a running
         plan); every candidate imagines them first, and their steps are not returned.
+        ``with_bump``: a third, the bump modality's term (n, T_F), None without a bump head.
         """
         gen = torch.Generator(device=self.device)
         gen.manual_seed(int(seed) if seed is not None else int(torch.seed() % 2**63))
@@ -118,8 +120,9 @@ class Engine:
             cand = chunk_actions(cand, self.stride, torch.cat([done, lead]))
         elif p:
             cand = torch.cat([lead.expand(n, p, 2), cand], dim=1)
-        epi, ext = efe_terms(self.model, self.feature_net, belief, cand, goal_feature, M, N,
-                             generator=gen)
-        epi, ext = (to_control_steps(x, self.stride, p + steps, pending)[:, p:]
-                    for x in (epi, ext))
-        return epi.cpu().numpy(), ext.cpu().numpy()
+        terms = efe_terms(self.model, self.feature_net, belief, cand, goal_feature, M, N,
+                          generator=gen, with_bump=True)
+        out = tuple(None if x is None else
+                    to_control_steps(x, self.stride, p + steps, pending)[:, p:].cpu().numpy()
+                    for x in terms)
+        return out if with_bump else out[:2]

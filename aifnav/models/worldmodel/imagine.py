@@ -37,6 +37,7 @@ from typing import NamedTuple
 import torch
 
 from aifnav.models.worldmodel.belief import Belief, kl_categorical, sample_st
+from aifnav.models.worldmodel.bump import bump_surprise
 from aifnav.models.worldmodel.feature import feature_mse
 
 
@@ -69,14 +70,16 @@ def draw_noise(model, steps: int, m: int, n: int, generator: torch.Generator | N
 @torch.no_grad()
 def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
               goal_feature: torch.Tensor, M: int, N: int,
-              generator: torch.Generator | None = None, noise: EFENoise | None = None
-              ) -> tuple[torch.Tensor, torch.Tensor]:
+              generator: torch.Generator | None = None, noise: EFENoise | None = None,
+              with_bump: bool = False) -> tuple[torch.Tensor, ...]:
     """Epistemic and extrinsic terms of eq. EFE_sample, averaged over the M × N samples.
 
     belief: batch 1, the posterior after o_t; candidates (n, T_F, 2) future actions,
     candidates[:, k] = a_{t+k}, which leads to imagined step k + 1 (o_{t+k+1});
     goal_feature (D,) = f(o_g).
-    Returns (epistemic (n, T_F), extrinsic (n, T_F)).
+    Returns (epistemic (n, T_F), extrinsic (n, T_F)); ``with_bump`` adds a third, the bump
+    modality's expected surprise under its preference (n, T_F) (``bump.py``), or None for a model
+    without a bump head.
     """
     if belief.batch != 1:
         raise ValueError(f"belief must have batch 1 (the robot's current belief), "
@@ -98,6 +101,8 @@ def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
     from_head = model.cfg.extrinsic_source == "head"
     epistemic = torch.empty(n, steps, dtype=dtype, device=device)
     extrinsic = torch.empty(n, steps, dtype=dtype, device=device)
+    bumps = model.bump_head is not None and with_bump
+    bump = torch.empty(n, steps, dtype=dtype, device=device) if bumps else None
     for t in range(steps):
         u_h = noise.h[t].view(1, M, 1, gh).expand(n, M, N, gh).reshape(batch, gh)
         u_prior = noise.prior[t].view(1, M, N, gl).expand(n, M, N, gl).reshape(batch, gl)
@@ -110,5 +115,7 @@ def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
         epistemic[:, t] = kl_categorical(post_l, prior_l).view(n, M * N).mean(1)
         f_hat = model.feature_head(imagined.features()) if from_head else feature(o_hat)
         extrinsic[:, t] = feature_mse(f_hat, goal).view(n, M * N).mean(1)
+        if bumps:
+            bump[:, t] = bump_surprise(model, imagined).view(n, M * N).mean(1)
         b = pred._replace(s_l=sample_st(post_l, u_post))
-    return epistemic, extrinsic
+    return (epistemic, extrinsic, bump) if with_bump else (epistemic, extrinsic)

@@ -94,6 +94,7 @@ class MTRSSM(nn.Module):
         self.decoder = Decoder(cfg, feat)
         # option (overshoot.py): f(o_t) read from the state; None in the paper's model
         self.feature_head = mlp(feat, cfg.hidden, cfg.feature_head) if cfg.feature_head else None
+        self.bump_head = mlp(feat, cfg.hidden, 1) if cfg.bump_head else None  # option (bump.py)
 
     # ------------------------------------------------------------------ state
     def initial(self, batch: int) -> Belief:
@@ -149,12 +150,13 @@ class MTRSSM(nn.Module):
 
     # ------------------------------------------------------------------ L_WM
     def loss(self, images: torch.Tensor, actions_prev: torch.Tensor, belief: Belief,
-             generator: torch.Generator | None = None, features: torch.Tensor | None = None
-             ) -> tuple[torch.Tensor, dict[str, float], Belief]:
+             generator: torch.Generator | None = None, features: torch.Tensor | None = None,
+             bumps: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float], Belief]:
         """L_WM over a (B, T, 3, H, W) chunk with actions a_{t-1} (B, T, 2), from ``belief``.
 
-        ``features`` (B, T, D) = f(o_t) feed the feature head when the model has one; the
-        options of ``overshoot.py`` add their terms (nothing when off).
+        ``features`` (B, T, D) = f(o_t) feed the feature head when the model has one, ``bumps``
+        (B, T) the bump flags of the steps that led to each frame its bump head (``bump.py``);
+        the options of ``overshoot.py`` add their terms (nothing when off).
 
         Returns the scalar loss (mean over B of the sum over T, divided by T so the scale does
         not depend on the chunk length), float metrics, and the final belief (not detached).
@@ -177,7 +179,7 @@ class MTRSSM(nn.Module):
         kl_l, kl_h, dl = torch.stack(kls_l, 1), torch.stack(kls_h, 1), torch.stack(dl_err, 1)
         total = rec + c.beta * (kl_l + kl_h) + c.dl_pred_weight * dl
         extra, extra_metrics = extra_terms(self, seq, torch.stack(posts, 1), actions_prev, images,
-                                           features, generator)
+                                           features, generator, bumps)
         loss = total.mean() + extra
         metrics = {
             "loss": float(loss.detach()),

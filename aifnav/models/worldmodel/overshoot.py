@@ -29,6 +29,7 @@ from __future__ import annotations
 import torch
 
 from aifnav.models.worldmodel.belief import Belief, kl_categorical, sample_st
+from aifnav.models.worldmodel.bump import bump_loss
 
 
 def flat(b: Belief) -> Belief:
@@ -43,18 +44,19 @@ def feature_error(model, b: Belief, target: torch.Tensor) -> torch.Tensor:
 
 def overshoot_terms(model, seq: Belief, posts_l: torch.Tensor, actions_prev: torch.Tensor,
                     images: torch.Tensor, features: torch.Tensor | None,
-                    generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+                    generator: torch.Generator | None = None,
+                    bumps: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """Open-loop terms over a chunk, a scalar to add to the batch-mean loss, and metrics.
 
     seq: filtered beliefs (B, T, ·); posts_l: their lower posteriors (B, T, Gl, Kl);
     actions_prev (B, T, 2) with actions_prev[:, t] = a_{t-1}; images (B, T, 3, H, W);
-    features (B, T, D) = f(o_t) or None.
+    features (B, T, D) = f(o_t) or None; bumps (B, T) flags of the steps into each frame or None.
     """
     c = model.cfg
     b, t = actions_prev.shape[:2]
     depth = min(c.overshoot, t - 1)
     total = images.new_zeros(())
-    kls, recs, feats = [], [], []
+    kls, recs, feats, hits = [], [], [], []
     cur = seq
     for k in range(1, depth + 1):
         # states at depth k-1 whose targets k-1 … T-2 advance to k … T-1
@@ -86,29 +88,40 @@ def overshoot_terms(model, seq: Belief, posts_l: torch.Tensor, actions_prev: tor
             fe = feature_error(model, state, features[:, k:].flatten(0, 1)).mean()
             total = total + c.feature_weight * fe / depth
             feats.append(float(fe.detach()))
+        if bumps is not None and model.bump_head is not None:
+            be = bump_loss(model, state, bumps[:, k:].flatten(0, 1)).mean()
+            total = total + c.bump_weight * be / depth
+            hits.append(float(be.detach()))
         cur = Belief(*(x.view(b, n, *x.shape[1:]) for x in state))
     metrics = {"os_kl": sum(kls) / max(len(kls), 1)}
     if recs:
         metrics["os_mse"] = sum(recs) / len(recs)
     if feats:
         metrics["os_feat"] = sum(feats) / len(feats)
+    if hits:
+        metrics["os_bump"] = sum(hits) / len(hits)
     return total, metrics
 
 
 def extra_terms(model, seq: Belief, posts_l: torch.Tensor, actions_prev: torch.Tensor,
                 images: torch.Tensor, features: torch.Tensor | None,
-                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
-    """The options' terms of one chunk (zero when all are off): the feature head on the
-    filtered states, then the overshooting terms. Shapes as :func:`overshoot_terms`."""
+                generator: torch.Generator | None = None,
+                bumps: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+    """The options' terms of one chunk (zero when all are off): the feature and bump heads on
+    the filtered states, then the overshooting terms. Shapes as :func:`overshoot_terms`."""
     c = model.cfg
     total, metrics = images.new_zeros(()), {}
     if features is not None and model.feature_head is not None:
         fe = feature_error(model, flat(seq), features.flatten(0, 1)).mean()
         total = total + c.feature_weight * fe
         metrics["feat"] = float(fe.detach())
+    if bumps is not None and model.bump_head is not None:
+        be = bump_loss(model, flat(seq), bumps.flatten(0, 1)).mean()
+        total = total + c.bump_weight * be
+        metrics["bump"] = float(be.detach())
     if c.overshoot > 0:
         os_total, os_metrics = overshoot_terms(model, seq, posts_l, actions_prev, images,
-                                               features, generator)
+                                               features, generator, bumps)
         total = total + os_total
         metrics.update(os_metrics)
     return total, metrics

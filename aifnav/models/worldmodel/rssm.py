@@ -55,6 +55,7 @@ class RSSM(nn.Module):
         self.decoder = Decoder(cfg, self.d_dim + self.s_dim)
         self.feature_head = (mlp(self.d_dim + self.s_dim, cfg.hidden, cfg.feature_head)
                              if cfg.feature_head else None)
+        self.bump_head = mlp(self.d_dim + self.s_dim, cfg.hidden, 1) if cfg.bump_head else None
 
     def initial(self, batch: int) -> Belief:
         p = next(self.parameters())
@@ -100,8 +101,8 @@ class RSSM(nn.Module):
         return imagine_step(self, belief, action_prev, generator)
 
     def loss(self, images: torch.Tensor, actions_prev: torch.Tensor, belief: Belief,
-             generator: torch.Generator | None = None, features: torch.Tensor | None = None
-             ) -> tuple[torch.Tensor, dict[str, float], Belief]:
+             generator: torch.Generator | None = None, features: torch.Tensor | None = None,
+             bumps: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float], Belief]:
         """β KL + image term over a (B, T, 3, H, W) chunk; same conventions as MTRSSM.loss."""
         c = self.cfg
         b, t = images.shape[:2]
@@ -116,7 +117,7 @@ class RSSM(nn.Module):
         seq = stack_beliefs(beliefs)
         rec = recon_loss(self, seq, images)
         extra, extra_metrics = extra_terms(self, seq, torch.stack(posts, 1), actions_prev, images,
-                                           features, generator)
+                                           features, generator, bumps)
         loss = (rec + c.beta * torch.stack(kls, 1)).mean() + extra
         metrics = {"loss": float(loss.detach()),
                    "recon_mse": float(rec.detach().mean()) / images[0, 0].numel(),
