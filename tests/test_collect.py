@@ -46,3 +46,21 @@ def test_parse_sizes():
     assert parse_sizes("120x160,60x80") == [(120, 160), (60, 80)]
     with pytest.raises(ValueError, match="--sizes"):
         parse_sizes("120by160")
+
+
+def test_careless_segments_make_bumps_and_the_bumper_state_is_recorded(tmp_path):
+    """The paper's careful operator never touches anything (bump_prob 0); careless segments
+    drive into obstacles, and ``blocked`` records every step the bumper was pressed."""
+    careful = Dataset.open(collect(tmp_path / "careful", episodes=1, steps=300, seed=2,
+                                   progress=False) and tmp_path / "careful")
+    assert careful.blocked is not None and careful.blocked.sum() == 0
+    assert careful.collision.sum() == 0
+    summary = collect(tmp_path / "bump", episodes=1, steps=300, seed=2, progress=False,
+                      bump_prob=0.5)
+    ds = Dataset.open(tmp_path / "bump")
+    assert summary["collisions"] >= 2 and ds.collision.sum() == summary["collisions"]
+    assert ds.blocked.sum() >= ds.collision.sum()  # pressed for as long as it pushes
+    # every contact onset is a step with the bumper pressed
+    assert set(np.flatnonzero(ds.collision)) <= set(np.flatnonzero(ds.blocked))
+    np.testing.assert_array_equal(ds.bumps, ds.blocked)
+    assert ds.meta["teleop_config"]["bump_prob"] == 0.5

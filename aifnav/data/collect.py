@@ -52,12 +52,14 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="frame sizes to store, HxW,... (add 240x320 for full frames)")
     parser.add_argument("--variant", default="main", help="room variant (aifnav.sim.layout)")
     parser.add_argument("--odom-noise", type=float, default=0.02)
+    parser.add_argument("--bump-prob", type=float, default=0.0,
+                        help="fraction of careless segments driven into an obstacle (bump data)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
 def collect(out: str | Path, episodes: int = 15, steps: int = 2000, seed: int = 0,
             sizes: list[tuple[int, int]] | None = None, variant: str = "main",
-            odom_noise: float = 0.02, progress: bool = True) -> dict:
+            odom_noise: float = 0.02, progress: bool = True, bump_prob: float = 0.0) -> dict:
     """Record ``episodes`` × ``steps`` of roaming into the dataset ``out``; returns its summary."""
     import numpy as np
     from tqdm import tqdm
@@ -75,7 +77,7 @@ def collect(out: str | Path, episodes: int = 15, steps: int = 2000, seed: int = 
     cam_hw = max([CAMERA_HW, *sizes], key=lambda hw: hw[0] * hw[1])
     room = Room(variant=variant, camera_hw=cam_hw, seed=seed, odom_noise=odom_noise)
     coverage = Coverage(room)
-    teleop_cfg = TeleopConfig()
+    teleop_cfg = TeleopConfig(bump_prob=bump_prob)
     t0 = time.perf_counter()
     render_s = step_s = 0.0
     collisions = 0
@@ -103,7 +105,8 @@ def collect(out: str | Path, episodes: int = 15, steps: int = 2000, seed: int = 
                 t = time.perf_counter()
                 onset = room.step(v, w, DT)
                 step_s += time.perf_counter() - t
-                writer.add(rgb, room.last_command, odom, bool(onset), pose_gt=pose)
+                writer.add(rgb, room.last_command, odom, bool(onset), pose_gt=pose,
+                           blocked=room.last_blocked)
                 bar.update(1)
             collisions += room.collisions
             writer.end_episode()
@@ -127,7 +130,8 @@ def collect(out: str | Path, episodes: int = 15, steps: int = 2000, seed: int = 
 
 def run(args: argparse.Namespace) -> int:
     summary = collect(args.out, args.episodes, args.steps, args.seed, parse_sizes(args.sizes),
-                      args.variant, args.odom_noise, progress=not args.no_progress)
+                      args.variant, args.odom_noise, progress=not args.no_progress,
+                      bump_prob=args.bump_prob)
     cov = summary["coverage"]
     print(f"wrote {args.out}: {args.episodes} episodes × {args.steps} steps "
           f"in {summary['seconds']} s")

@@ -7,6 +7,9 @@ A dataset is a directory::
     actions.f4              float32 (N, 2): a_t = (v, w) executed from frame t to frame t+1
     odom.f4                 float32 (N, 3): odometry (x, y, yaw) at frame t (never ground truth)
     collision.u1            uint8 (N,): a contact began during step t
+    blocked.u1              uint8 (N,), optional: the bumper was pressed during step t (the robot
+                            pushed against something: what /hazard_detection BUMP reports while
+                            in contact; the bump modality's data, aifnav/models/worldmodel/bump.py)
     pose_gt.f4              float32 (N, 3), sim only: ground-truth pose, for coverage and eval
 
 Writes go to a sibling temporary directory that is renamed into place on ``close()``, so a crash
@@ -56,6 +59,7 @@ class DatasetWriter:
         self._actions: list[np.ndarray] = []
         self._odom: list[np.ndarray] = []
         self._collision: list[int] = []
+        self._blocked: list[int] = []
         self._pose_gt: list[np.ndarray] = []
         self.episodes: list[list[int]] = []
         self._ep_start: int | None = None
@@ -71,7 +75,8 @@ class DatasetWriter:
             self.episodes.append([self._ep_start, self.n])
         self._ep_start = None
 
-    def add(self, rgb: np.ndarray, action, odom, collision: bool = False, pose_gt=None) -> None:
+    def add(self, rgb: np.ndarray, action, odom, collision: bool = False, pose_gt=None,
+            blocked: bool | None = None) -> None:
         """One frame ``rgb`` (H, W, 3) uint8, the action a_t taken after it, its odometry."""
         if self._ep_start is None:
             self.begin_episode()
@@ -80,6 +85,8 @@ class DatasetWriter:
         self._actions.append(np.asarray(action, np.float32).reshape(2))
         self._odom.append(np.asarray(odom, np.float32).reshape(3))
         self._collision.append(int(bool(collision)))
+        if blocked is not None:
+            self._blocked.append(int(bool(blocked)))
         if self.has_pose_gt:
             self._pose_gt.append(np.asarray(pose_gt, np.float32).reshape(3))
         self.n += 1
@@ -93,6 +100,11 @@ class DatasetWriter:
         np.asarray(self._actions, np.float32).reshape(-1, 2).tofile(self.tmp / "actions.f4")
         np.asarray(self._odom, np.float32).reshape(-1, 3).tofile(self.tmp / "odom.f4")
         np.asarray(self._collision, np.uint8).tofile(self.tmp / "collision.u1")
+        if self._blocked:
+            if len(self._blocked) != self.n:
+                raise ValueError(f"blocked given for {len(self._blocked)} of {self.n} frames: "
+                                 f"give it for every frame or none")
+            np.asarray(self._blocked, np.uint8).tofile(self.tmp / "blocked.u1")
         if self.has_pose_gt:
             np.asarray(self._pose_gt, np.float32).reshape(-1, 3).tofile(self.tmp / "pose_gt.f4")
         meta = {
@@ -137,6 +149,12 @@ class Dataset:
     collision: np.ndarray  # (N,)
     pose_gt: np.ndarray | None  # (N, 3)
     episodes: np.ndarray  # (E, 2) [start, end)
+    blocked: np.ndarray | None = None  # (N,), when recorded
+
+    @property
+    def bumps(self) -> np.ndarray:
+        """The bump modality's flags (N,): ``blocked`` where recorded, else the onsets."""
+        return self.blocked if self.blocked is not None else self.collision
 
     @classmethod
     def open(cls, root: str | Path) -> Dataset:
@@ -153,9 +171,11 @@ class Dataset:
             return np.fromfile(root / name, dtype=dtype).reshape(shape)
 
         pose = load("pose_gt.f4", np.float32, (n, 3)) if meta.get("has_pose_gt") else None
+        blocked = (load("blocked.u1", np.uint8, (n,)) if (root / "blocked.u1").is_file()
+                   else None)
         return cls(root, meta, load("actions.f4", np.float32, (n, 2)),
                    load("odom.f4", np.float32, (n, 3)), load("collision.u1", np.uint8, (n,)),
-                   pose, np.asarray(meta["episodes"], np.int64).reshape(-1, 2))
+                   pose, np.asarray(meta["episodes"], np.int64).reshape(-1, 2), blocked)
 
     def __len__(self) -> int:
         return int(self.meta["num_steps"])

@@ -13,7 +13,7 @@ p, p+k, p+2k, …), so no frame is thrown away. Step j of a strided episode hold
 - the frame (every stored size), odometry and (sim) true pose at source frame p + jk;
 - the action: the mean (v, w) command over the k source steps p + jk … p + jk + k − 1, i.e. the
   velocity that, held for k·DT, covers the same motion to first order;
-- the collision flag: any contact in those k steps.
+- the collision flag (and ``blocked`` where recorded): any in those k steps.
 
 The last, incomplete chunk of each phase is dropped. The result is written like every dataset
 (a temporary directory renamed into place), with ``dt`` = k·DT and ``stride`` = {source, k} in
@@ -89,6 +89,8 @@ def write_strided(source: str | Path, k: int, out: str | Path) -> Path:
         chunk_mean(ds.actions, starts, k).tofile(tmp / "actions.f4")
         ds.odom[starts].astype(np.float32).tofile(tmp / "odom.f4")
         chunk_any(ds.collision, starts, k).tofile(tmp / "collision.u1")
+        if ds.blocked is not None:
+            chunk_any(ds.blocked, starts, k).tofile(tmp / "blocked.u1")
         if ds.pose_gt is not None:
             ds.pose_gt[starts].astype(np.float32).tofile(tmp / "pose_gt.f4")
         dt = float(ds.meta.get("dt", 0.2)) * k

@@ -18,6 +18,12 @@ a person with a joystick:
 
 The operator sees the robot's ground-truth pose, as a person in the room would; only images,
 commands and odometry go into the dataset the models train on.
+
+``bump_prob`` (0 by default, as the paper's careful operator): the probability that a segment is
+*careless* — driven forward at the obstacle nearest ahead with no safety check, pushing on for a
+moment after contact — so the data hold bumps to learn the bump modality from
+(``aifnav/models/worldmodel/bump.py``). Measured: with 0 the 40-episode dataset holds no contact
+at all.
 """
 
 from __future__ import annotations
@@ -49,6 +55,7 @@ class TeleopConfig:
     jitter: float = 0.35  # random score added per candidate: a person is not an optimiser
     # forward, arc, turn, pause, reverse
     mode_probs: tuple[float, float, float, float, float] = (0.36, 0.36, 0.2, 0.04, 0.04)
+    bump_prob: float = 0.0  # fraction of segments driven into the nearest obstacle ahead
 
 
 MODES = ("forward", "arc", "turn", "pause", "reverse")
@@ -74,6 +81,7 @@ class RoamingTeleop:
         self.target_steps = 0
         self.dist_field: np.ndarray | None = None
         self.replans = 0
+        self.careless = False  # the running segment ignores the safety check
 
     # --- the operator's loop -----------------------------------------------------------------
     def act(self) -> tuple[float, float]:
@@ -82,8 +90,8 @@ class RoamingTeleop:
             raise RuntimeError("RoamingTeleop.act called before Room.reset")
         self.coverage.add(pose)
         self._update_target(pose)
-        if self.segment_left <= 0 or not self._safe(pose, self.cmd, self.target_cmd,
-                                                     round(self.cfg.safety_s / self.dt)):
+        if self.segment_left <= 0 or (not self.careless and not self._safe(
+                pose, self.cmd, self.target_cmd, round(self.cfg.safety_s / self.dt))):
             if self.segment_left > 0:
                 self.replans += 1
             self._plan_segment(pose)
@@ -134,7 +142,28 @@ class RoamingTeleop:
                 last = p
         return True
 
+    def _careless_segment(self, pose: Pose) -> tuple[np.ndarray, int] | None:
+        """Forward (v, w) that meets an obstacle soonest within 4 s, held until 1–2 s after the
+        contact; None when nothing is within reach."""
+        best = None
+        for _ in range(self.cfg.candidates):
+            target = np.array([self.rng.uniform(0.15, MAX_LINEAR), self.rng.normal(0.0, 0.3)])
+            poses = self._rollout(pose, self.cmd, target, round(4.0 / self.dt))
+            hit = next((k for k, p in enumerate(poses) if not self.room.is_free(p, 0.0)), None)
+            if hit is not None and (best is None or hit < best[1]):
+                best = (target, hit)
+        if best is None:
+            return None
+        return best[0], best[1] + round(self.rng.uniform(1.0, 2.0) / self.dt)
+
     def _plan_segment(self, pose: Pose) -> None:
+        self.careless = False
+        if self.cfg.bump_prob > 0 and self.rng.random() < self.cfg.bump_prob:
+            seg = self._careless_segment(pose)
+            if seg is not None:
+                self.target_cmd, self.segment_left = seg
+                self.careless = True
+                return
         best, best_score = None, -math.inf
         for _ in range(self.cfg.candidates):
             target, steps = self._sample_segment()

@@ -193,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
                          f"{data_stride}")
     frames, actions = ds.frames(cfg.image_hw), training_actions(ds, tcfg.action_source)
     features = frame_features(tcfg.feature_checkpoint, frames) if cfg.feature_head else None
-    collision = ds.collision.astype(np.float32) if cfg.bump_head else None
+    collision = ds.bumps.astype(np.float32) if cfg.bump_head else None
     train_eps, val_eps = split_episodes(ds, tcfg.held_out)
     windows = WindowView(ds, windowing_for(tcfg.seq_len), train_eps)
     if len(windows) == 0:
