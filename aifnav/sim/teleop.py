@@ -90,7 +90,14 @@ class RoamingTeleop:
             raise RuntimeError("RoamingTeleop.act called before Room.reset")
         self.coverage.add(pose)
         self._update_target(pose)
-        if self.segment_left <= 0 or (not self.careless and not self._safe(
+        pushing = self.room.last_blocked and not self.careless
+        if (self.segment_left <= 0 or pushing and self.target_cmd[0] > 0) and (
+                self.careless or pushing):
+            # a person who has run into something backs off it first
+            self.careless = False
+            self.target_cmd = np.array([MIN_LINEAR, self.rng.normal(0.0, 0.5)])
+            self.segment_left = round(self.rng.uniform(0.8, 1.6) / self.dt)
+        elif self.segment_left <= 0 or (not self.careless and not self._safe(
                 pose, self.cmd, self.target_cmd, round(self.cfg.safety_s / self.dt))):
             if self.segment_left > 0:
                 self.replans += 1
