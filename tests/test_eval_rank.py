@@ -68,7 +68,10 @@ def test_entry_keys_and_bounds(states, tmp_path):
     entry, strips = rank.evaluate_model(model, feature, states, args())
     assert entry["action_sensitivity"]["8"] > 0
     assert set(entry["rank_fidelity"]) == {"extrinsic", "epistemic", "G_progress",
-                                           "extrinsic_progress", "rendered_extrinsic_progress"}
+                                           "extrinsic_progress", "rendered_extrinsic_progress",
+                                           "bump_collisions"}
+    c = entry["collisions"]
+    assert c["fewest"] <= c["random"] + 1e-9 and c["fewest"] <= c["efe"] + 1e-9
     p = entry["progress_m"]
     assert p["oracle"] >= p["efe"] - 1e-9 and p["oracle"] >= p["random"] - 1e-9
     rank.save_strip(tmp_path / "strip.png", strips, "tiny")
@@ -88,4 +91,9 @@ def test_a_strided_model_is_scored_on_the_same_control_steps(states):
     assert torch.equal(frames[:, 0], frames[:, 3]) and torch.equal(frames[:, 4], frames[:, 7])
     entry, _ = rank.evaluate_model(model, feature, states, args())
     assert set(entry["action_sensitivity"]) == {"8"} and entry["action_sensitivity"]["8"] > 0
+    # a bump head answers a bump term; its Spearman with the true collisions is reported
+    torch.manual_seed(1)
+    bumpy = build_world_model(world_model_config("mtrssm", "tiny", bump_head=True)).eval()
+    entry, _ = rank.evaluate_model(bumpy, feature, states, args())
+    assert "bump_collisions" in entry["rank_fidelity"] and "efe" in entry["collisions"]
     assert np.isfinite(entry["progress_m"]["efe"])

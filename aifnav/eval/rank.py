@@ -25,7 +25,9 @@ Two numbers per world model (``rank.json``, ``rank.md``):
   (e.g. every candidate blocked) is left out of that mean.
 
 Beside them, the bounds of choosing among the same candidates: the true progress of the
-candidate EFE picks, of a uniform random pick (the mean) and of the best candidate (the oracle).
+candidate EFE picks, of a uniform random pick (the mean) and of the best candidate (the oracle);
+and the collisions of the pick beside a random pick's and the fewest any candidate has, with
+the Spearman of the bump term (a model with ``bump_head``) against the true collisions.
 
 Also writes ``strip_<model>.png``: rendered vs imagined frames under two commands at a few poses.
 """
@@ -229,6 +231,8 @@ def evaluate_model(model, feature, states: list[State], args) -> tuple[dict, lis
     rho = {"extrinsic": [], "epistemic": [], "G_progress": [], "extrinsic_progress": [],
            "rendered_extrinsic_progress": []}
     picks = {"efe": [], "random": [], "oracle": [], "rendered_extrinsic": []}
+    rho["bump_collisions"] = []
+    collisions = {"efe": [], "random": [], "fewest": []}
     strips = []
     cmd_actions = torch.tensor([[v] * args.horizon for v in COMMANDS.values()])
     for k, st in enumerate(states):
@@ -253,13 +257,20 @@ def evaluate_model(model, feature, states: list[State], args) -> tuple[dict, lis
         goal_f = feature(to_tensor(st.goal_frame)[None])[0]
         gen = torch.Generator().manual_seed(seed)
         stride = stride_of(model)
-        epi, ext = efe_terms(model, feature, belief,
-                             chunk_actions(torch.from_numpy(st.candidates), stride), goal_f,
-                             args.M, args.N, generator=gen)
-        epi, ext = (to_control_steps(x, stride, args.horizon).numpy() for x in (epi, ext))
+        terms = efe_terms(model, feature, belief,
+                          chunk_actions(torch.from_numpy(st.candidates), stride), goal_f,
+                          args.M, args.N, generator=gen, with_bump=True)
+        epi, ext, bump = (None if x is None else to_control_steps(x, stride, args.horizon).numpy()
+                          for x in terms)
         r_epi, r_ext = rendered_terms(model, feature, belief, st, goal_f, seed)
-        g = combine(epi, ext, args.n, "full")
+        g = combine(epi, ext, args.n, "full", bump)
         prog = st.cand_progress
+        hits = st.cand_collisions.astype(float)
+        if bump is not None:  # does the bump term know which candidates collide?
+            rho["bump_collisions"].append(spearman(bump.mean(1), hits))
+        collisions["efe"].append(float(hits[int(np.argmin(g))]))
+        collisions["random"].append(float(hits.mean()))
+        collisions["fewest"].append(float(hits.min()))
         rho["extrinsic"].append(spearman(ext.mean(1), r_ext))
         rho["epistemic"].append(spearman(epi.mean(1), r_epi))
         rho["G_progress"].append(spearman(-g, prog))
@@ -281,7 +292,7 @@ def evaluate_model(model, feature, states: list[State], args) -> tuple[dict, lis
             f"{cmd_names[i]}-{cmd_names[j]}": {
                 "imagined_mse": float(np.mean(imag_diff[h][(i, j)])),
                 "rendered_mse": float(np.mean(real_diff[h][(i, j)]))} for i, j in pairs}
-    fidelity = {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+    fidelity = {k: float(np.nanmean(v)) if len(v) and np.isfinite(v).any() else float("nan")
                 for k, v in rho.items()}
     entry = {
         "action_sensitivity": sens,
@@ -289,6 +300,7 @@ def evaluate_model(model, feature, states: list[State], args) -> tuple[dict, lis
                              for h in HORIZONS if h <= args.horizon},
         "rank_fidelity": fidelity,
         "progress_m": {k: float(np.mean(v)) for k, v in picks.items()},
+        "collisions": {k: float(np.mean(v)) for k, v in collisions.items()},
         "breakdown": {"command_pairs": breakdown,
                       "decisions_counted": {k: int(np.isfinite(v).sum()) for k, v in rho.items()},
                       "per_decision": {k: [None if not math.isfinite(x) else x for x in v]
@@ -364,6 +376,15 @@ def table(results: dict, args) -> str:
         p = e["progress_m"]
         lines.append(f"| {name} | {p['efe']:.3f} | {p['random']:.3f} | "
                      f"{p['rendered_extrinsic']:.3f} | {p['oracle']:.3f} |")
+    lines += ["", "Collision onsets of the chosen candidate over its 64 steps (mean over "
+              "decisions; G includes the bump term where the model has one), and Spearman of the "
+              "imagined bump term with the candidates' true collisions:", "",
+              "| model | EFE pick | random pick | fewest (oracle) | ρ bump~collisions |",
+              "|---|---|---|---|---|"]
+    for name, e in results.items():
+        c = e["collisions"]
+        lines.append(f"| {name} | {c['efe']:.2f} | {c['random']:.2f} | {c['fewest']:.2f} | "
+                     f"{e['rank_fidelity']['bump_collisions']:.3f} |")
     return "\n".join(lines) + "\n"
 
 
