@@ -28,6 +28,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("serve", "bridge"): ("services.robot_bridge.service", "robot bridge (sim or ROS 2)"),
     ("serve", "policy"): ("services.policy.service", "candidate proposals (diffusion/gsp/cem)"),
     ("serve", "worldmodel"): ("services.worldmodel.service", "belief + EFE terms"),
+    ("serve", "bound"): ("services.worldmodel.scorer",
+                         "a bound in the world model's place: random / oracle / render (sim)"),
     ("serve", "selector"): ("services.selector.service", "EFE action selection loop"),
     ("train", "worldmodel"): ("aifnav.train.worldmodel", "train MTRSSM / RSSM variants"),
     ("train", "feature"): ("aifnav.train.feature", "train the feature encoder f"),

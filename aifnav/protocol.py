@@ -385,6 +385,16 @@ class Heartbeat(Message):
     stamp: float = 0.0
 
 
+class GoalTruth(BaseModel):
+    """Sim only, for the bounds and never read by a method: where the goal image was taken and
+    which room the trial drives in. ``aifnav eval nav`` fills it; the ``oracle`` and ``render``
+    bounds (``services/worldmodel/scorer.py``) score candidates with it."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    pose: Pose2D  # the goal area is GOAL_RADIUS and GOAL_YAW_TOL around it (sim/patterns.py)
+    room: str = Field(default="main", max_length=MAX_ID_CHARS)  # the robot's room variant
+
+
 class Goal(Message):
     """``aif/<robot>/goal``: the goal image o_g (and where it came from, for people)."""
 
@@ -392,6 +402,8 @@ class Goal(Message):
     image: Image
     name: str = Field(default="", max_length=MAX_TEXT_CHARS)
     stamp: float = 0.0
+    # sim only, for the bounds (never read by a method): the goal's true pose and the trial's room
+    truth: GoalTruth | None = None
 
 
 class Episode(Message):

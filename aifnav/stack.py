@@ -23,7 +23,10 @@ MODELS = Path(__file__).resolve().parent.parent / "models"
 
 @dataclass
 class StackSpec:
-    """What to run: which world model, policy and selector mode, with which checkpoints."""
+    """What to run: which world model, policy and selector mode, with which checkpoints.
+
+    ``bound`` (random | oracle | render): a bound of ``aifnav.eval.bounds`` answers the world
+    model's EFE queries instead (``serve bound``; render filters with ``world_model``)."""
 
     world_model: str = "mtrssm"
     policy: str = "diffusion"
@@ -34,6 +37,7 @@ class StackSpec:
     lockstep: bool = True
     models: Path = MODELS
     seed: int = 0
+    bound: str | None = None
     extra: dict[str, list[str]] = field(default_factory=dict)  # service → extra flags
 
     def with_(self, models: str | Path | None = None, **changes) -> StackSpec:
@@ -51,6 +55,10 @@ METHODS: dict[str, StackSpec] = {
     "rssm": StackSpec(world_model="rssm"),
     "gsp": StackSpec(policy="gsp"),
     "cem": StackSpec(policy="cem", extra={"selector": ["--propose-timeout", "900"]}),
+    # the bounds (sim only): the same candidates and selector, scored by the sim's truth
+    "random": StackSpec(bound="random"),
+    "oracle": StackSpec(bound="oracle"),
+    "render": StackSpec(bound="render"),
 }
 
 
@@ -84,13 +92,17 @@ class Stack:
         if s.N is not None:
             sampling += ["--N", str(s.N)]
         policy_ckpt = [] if s.policy == "cem" else ["--checkpoint", str(ck / s.policy)]
+        worldmodel = ["serve", "worldmodel", "--model", s.world_model]
+        if s.bound is not None:
+            worldmodel = ["serve", "bound", "--kind", s.bound, "--seed", str(s.seed)]
+        if s.bound in (None, "render"):
+            worldmodel += ["--checkpoint", str(ck / s.world_model), "--feature",
+                           str(ck / "feature")]
         cmds = {
             "router": ["router", *self._zenoh(listen=True)],
             "bridge": ["serve", "bridge", "--backend", "sim", "--robot", s.robot,
                        "--lockstep" if s.lockstep else "--realtime", *self._zenoh()],
-            "worldmodel": ["serve", "worldmodel", "--model", s.world_model, "--checkpoint",
-                           str(ck / s.world_model), "--feature", str(ck / "feature"),
-                           "--robot", s.robot, *self._zenoh()],
+            "worldmodel": [*worldmodel, "--robot", s.robot, *self._zenoh()],
             "policy": ["serve", "policy", "--kind", s.policy, *policy_ckpt, "--robot", s.robot,
                        *self._zenoh()],
             "selector": ["serve", "selector", "--mode", s.mode, "--robot", s.robot,

@@ -34,3 +34,23 @@ def test_a_rerun_skips_finished_trials_and_tables_use_all_rows(tmp_path):
     assert summary["trials"] == 5 and summary["success"] == 60.0
     assert summary["collisions"] == 2.0
     assert "| ours | 60.0 |" in table_markdown("ours", "main", summary)
+
+
+def test_every_table_shows_the_bounds_beside_the_methods(tmp_path):
+    from aifnav.eval.nav import BOUNDS, tables_markdown
+
+    def write(method, successes):
+        d = tmp_path / f"{method}-main"
+        d.mkdir()
+        rows = [{"spec": {"case_id": str(i), "trial": 0, "exploration": i % 2 == 0},
+                 "success": ok, "collisions": 1, "steps": 500} for i, ok in enumerate(successes)]
+        (d / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    write("oracle", [True, True])
+    write("ours", [True, False])
+    write("random", [False, False])
+    lines = tables_markdown(tmp_path, "main").splitlines()
+    body = [ln for ln in lines if ln.startswith("| ") and "method" not in ln]
+    assert [ln.split(" | ")[0] for ln in body] == [
+        "| ours", f"| {BOUNDS['random']}", f"| {BOUNDS['oracle']}"]
+    assert "| 100.0 |" in body[2] and "| 50.0 |" in body[0]

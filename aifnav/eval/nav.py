@@ -9,7 +9,14 @@ Settings (paper Sections IV-G, IV-J):
 
 Each trial drives the running services over Zenoh (or a stack this command launches with
 ``--launch``), sim in lockstep, 1000-step limit, success = goal area entered. Results append to
-``trials.jsonl`` as they finish; a rerun skips finished trials.
+``trials.jsonl`` as they finish (with every decision: its step, the true pose, the chosen
+candidate, per-candidate EFE terms and G); the arrays behind each decision (candidates, per-step
+terms) go to ``decisions/case_<case>_<trial>.npz`` beside it. A rerun skips finished trials.
+
+Bounds (``--method random|oracle|render``, sim only; ``aifnav.eval.bounds``): the same candidates
+and the same selector, scored by a uniform pick, by ground truth, or by the paper's terms on
+frames rendered along the true paths. ``<out>/table-<setting>.md`` holds every method run under
+``--out`` for that setting, the bounds beside them.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from aifnav import protocol, transport
-from aifnav.eval.trial import TrialRecorder, TrialSpec, render_goal, run_trial
+from aifnav.eval.trial import TrialRecorder, TrialSpec, decision_arrays, render_goal, run_trial
 from aifnav.sim import patterns as pt
 from aifnav.sim.plot import draw_room
 from aifnav.sim.room import Room
@@ -40,7 +47,12 @@ from services.client.service import open_client
 
 log = logging.getLogger("aifnav.eval.nav")
 
-METHODS = ("ours", "only-extrinsic", "only-epistemic", "rssm", "gsp", "cem")
+METHODS = ("ours", "only-extrinsic", "only-epistemic", "rssm", "gsp", "cem",
+           "random", "oracle", "render")
+# the bounds, as every table labels them (never methods: they read the sim's truth)
+BOUNDS = {"random": "bound: random pick among the candidates",
+          "render": "bound: paper's EFE on rendered frames (perfect imagination)",
+          "oracle": "bound: ground-truth shortest-path scoring"}
 SETTINGS = ("main", "random", "unseen")
 
 
@@ -110,16 +122,34 @@ def summarize(rows: list[dict]) -> dict:
             "steps": float(np.mean([r["steps"] for r in rows])) if rows else float("nan")}
 
 
-def table_markdown(method: str, setting: str, s: dict) -> str:
+HEADER = ["| method | success % (all) | Exp | NoExp | collisions / trial | mean steps |",
+          "|---|---|---|---|---|---|"]
+
+
+def table_row(method: str, s: dict) -> str:
     def f(v):
         return "–" if v != v else f"{v:.1f}"
 
-    return "\n".join([
-        f"### {method} — {setting} setting ({s['trials']} trials)", "",
-        "| method | success % (all) | Exp | NoExp | collisions / trial | mean steps |",
-        "|---|---|---|---|---|---|",
-        f"| {method} | {f(s['success'])} | {f(s['exp'])} ({s['n_exp']}) | "
-        f"{f(s['noexp'])} ({s['n_noexp']}) | {s['collisions']:.3f} | {s['steps']:.0f} |", ""])
+    return (f"| {BOUNDS.get(method, method)} | {f(s['success'])} | {f(s['exp'])} ({s['n_exp']}) "
+            f"| {f(s['noexp'])} ({s['n_noexp']}) | {s['collisions']:.3f} | {s['steps']:.0f} |")
+
+
+def table_markdown(method: str, setting: str, s: dict) -> str:
+    return "\n".join([f"### {method} — {setting} setting ({s['trials']} trials)", "", *HEADER,
+                      table_row(method, s), ""])
+
+
+def tables_markdown(out: Path, setting: str) -> str:
+    """Every method run under ``out`` for ``setting`` in one table: methods first, then the
+    bounds (random, render, oracle), each over the trials it has."""
+    order = [m for m in METHODS if m not in BOUNDS] + list(BOUNDS)
+    rows = []
+    for method in order:
+        done = load_done(out / f"{method}-{setting}" / "trials.jsonl")
+        if done:
+            rows.append(table_row(method, summarize(list(done.values()))))
+    return "\n".join([f"### {setting} setting: the methods, then the bounds (sim only; trials "
+                      f"in parentheses)", "", *HEADER, *rows, ""])
 
 
 def plot_trial(result, out: Path) -> None:
@@ -200,6 +230,11 @@ def run(args: argparse.Namespace) -> int:
                 fh.write(json.dumps(row) + "\n")
             np.save(out / "plots" / f"path_{spec.case_id}_{spec.trial}.npy",
                     np.asarray(result.path, np.float32))
+            arrays = decision_arrays(result)
+            if arrays:
+                (out / "decisions").mkdir(exist_ok=True)
+                np.savez_compressed(out / "decisions" / f"case_{spec.case_id}_{spec.trial}.npz",
+                                    **arrays)
             plot_trial(result, out / "plots" / f"case_{spec.case_id}_{spec.trial}.png")
             log.info("case %s trial %d: %s in %d steps, %d collisions, %.0f s", spec.case_id,
                      spec.trial, "success" if result.success else "fail", result.steps,
@@ -214,5 +249,8 @@ def run(args: argparse.Namespace) -> int:
     md = table_markdown(args.method, args.setting, summary)
     (out / "table.md").write_text(md)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    every = tables_markdown(Path(args.out), args.setting)
+    (Path(args.out) / f"table-{args.setting}.md").write_text(every)
     print(md)
+    print(every)
     return 0

@@ -45,10 +45,11 @@ from tqdm import tqdm
 
 from aifnav.atomic import write_atomic
 from aifnav.data.dataset import resize
+from aifnav.eval.truth import drive, rendered_terms, to_tensor
 from aifnav.models.checkpoint import load_feature, load_policy, load_world_model
 from aifnav.models.efe import combine
 from aifnav.models.worldmodel.belief import sample_st
-from aifnav.models.worldmodel.feature import feature_mse, spearman
+from aifnav.models.worldmodel.feature import spearman
 from aifnav.models.worldmodel.imagine import draw_noise, efe_terms
 from aifnav.models.worldmodel.stride import chunk_actions, stride_of, to_control_steps
 from aifnav.sim import patterns
@@ -98,18 +99,6 @@ class State:
     cmd_frames: np.ndarray  # (len(COMMANDS), T, 60, 80, 3) uint8
 
 
-def drive(room, pose, actions, hw) -> tuple[np.ndarray, tuple, int]:
-    """Frames (T, h, w, 3) after each step of ``actions`` (T, 2) from ``pose``, the end pose and
-    the collision onsets on the way."""
-
-    room.reset(pose)
-    frames, hits = [], 0
-    for v, w in actions:
-        hits += room.step(float(v), float(w))
-        frames.append(resize(room.render(), hw))
-    return np.stack(frames), room.pose, hits
-
-
 def sample_states(policy, args, hw=(60, 80)) -> list[State]:
 
     rng = np.random.default_rng(args.seed)
@@ -154,12 +143,6 @@ def sample_states(policy, args, hw=(60, 80)) -> list[State]:
 # ------------------------------------------------------------------ the model side
 
 
-def to_tensor(frames: np.ndarray) -> torch.Tensor:
-    """(…, H, W, 3) uint8 → (…, 3, H, W) float in [0, 1]."""
-    x = torch.from_numpy(np.ascontiguousarray(frames)).float().div_(255.0)
-    return x.movedim(-1, -3)
-
-
 @torch.no_grad()
 def warm_belief(model, state: State, seed: int):
     """The posterior after filtering the warm-up frames, a_{-1} = 0. A strided model (k > 1)
@@ -197,26 +180,6 @@ def imagine_frames(model, belief, actions: torch.Tensor, seed: int) -> torch.Ten
         b = pred._replace(s_l=sample_st(prior_l, noise.prior[k, 0, 0].view(1, -1).expand(c, -1)))
         out.append(model.decode(b).clamp(0.0, 1.0))
     return to_control_steps(torch.stack(out, 1), stride, steps)
-
-
-@torch.no_grad()
-def rendered_terms(model, feature, belief, state: State, goal_f: torch.Tensor, seed: int):
-    """The EFE terms on the rendered frames: extrinsic MSE(f(o_τ), f(o_g)) and epistemic
-    KL[q ‖ p] while filtering them with the candidate actions. Two (C,) arrays (means over τ).
-    A strided model filters every k-th rendered frame with the chunk means of the actions."""
-
-    c, t = state.candidates.shape[:2]
-    frames = to_tensor(state.cand_frames)  # (C, T, 3, H, W)
-    ext = feature_mse(feature(frames.flatten(0, 1)), goal_f.view(1, -1)).view(c, t).mean(1)
-    gen = torch.Generator().manual_seed(seed)
-    stride = stride_of(model)
-    b = belief.repeat(c)
-    acts = chunk_actions(torch.from_numpy(state.candidates), stride)
-    kls = []
-    for k in range(t // stride):
-        b, st = model.observe(b, acts[:, k], frames[:, (k + 1) * stride - 1], gen)
-        kls.append(st["kl_l"])
-    return torch.stack(kls, 1).mean(1).numpy(), ext.numpy()
 
 
 def evaluate_model(model, feature, states: list[State], args) -> tuple[dict, list]:
@@ -257,7 +220,8 @@ def evaluate_model(model, feature, states: list[State], args) -> tuple[dict, lis
                              chunk_actions(torch.from_numpy(st.candidates), stride), goal_f,
                              args.M, args.N, generator=gen)
         epi, ext = (to_control_steps(x, stride, args.horizon).numpy() for x in (epi, ext))
-        r_epi, r_ext = rendered_terms(model, feature, belief, st, goal_f, seed)
+        r_epi, r_ext = (x.mean(1).numpy() for x in rendered_terms(
+            model, feature, belief, st.candidates, st.cand_frames, goal_f, seed))
         g = combine(epi, ext, args.n, "full")
         prog = st.cand_progress
         rho["extrinsic"].append(spearman(ext.mean(1), r_ext))

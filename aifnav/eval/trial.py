@@ -43,14 +43,35 @@ class TrialResult:
     decisions: int
     wall_s: float
     path: list[list[float]] = field(default_factory=list)  # [step, x, y, yaw]
-    reports: list[dict] = field(default_factory=list)  # per decision: n, chosen, epi, ext, G
+    # per decision: n, step, the true pose then, chosen, per-candidate means of epi and ext, G
+    reports: list[dict] = field(default_factory=list)
+    # per decision, the arrays behind it: candidates (C, 2 + T_F, 2), epistemic and extrinsic
+    # (C, T_F) per step (``decision_arrays`` stacks them for a file beside trials.jsonl)
+    terms: list[dict] = field(default_factory=list)
     reason: str = ""
 
     def row(self) -> dict:
         d = asdict(self)
-        d.pop("path")
-        d.pop("reports")
+        for big in ("path", "reports", "terms"):
+            d.pop(big)
         return d
+
+
+def decision_arrays(result: TrialResult) -> dict[str, np.ndarray]:
+    """Every decision of a trial as arrays over decisions D: n, step, chosen (D,), pose (D, 3)
+    (NaN where the path lacks the step), precision (D,), G (D, C), candidates (D, C, 2 + T_F, 2),
+    epistemic and extrinsic (D, C, T_F). Decisions of another shape (C or T_F) are left out."""
+    reps, terms = result.reports, result.terms
+    if not reps:
+        return {}
+    shape = np.shape(terms[0]["candidates"])
+    keep = [k for k, t in enumerate(terms) if np.shape(t["candidates"]) == shape]
+    out = {key: np.asarray([reps[k][key] for k in keep])
+           for key in ("n", "step", "chosen", "precision", "G")}
+    out["pose"] = np.asarray([reps[k]["pose"] or [np.nan] * 3 for k in keep], np.float64)
+    for key in ("candidates", "epistemic", "extrinsic"):
+        out[key] = np.stack([np.asarray(terms[k][key], np.float32) for k in keep])
+    return out
 
 
 def render_goal(pose: tuple[float, float, float], variant: str = "main") -> np.ndarray:
@@ -120,7 +141,10 @@ def run_trial(client, spec: TrialSpec, goal_rgb: np.ndarray, max_steps: int = 10
 
 def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, recorder):
     t0 = time.monotonic()
-    goal = client.set_goal(goal_rgb, name=f"case {spec.case_id}")
+    # the goal's true pose rides along for the bounds only (oracle, render); no method reads it
+    truth = protocol.GoalTruth(pose=protocol.Pose2D(x=spec.goal[0], y=spec.goal[1],
+                                                    yaw=spec.goal[2]), room=spec.variant)
+    goal = client.set_goal(goal_rgb, name=f"case {spec.case_id}", truth=truth)
     if recorder is not None:
         recorder.on_goal(goal)
     client.reset_episode(spec.episode)
@@ -129,6 +153,7 @@ def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, reco
     path: list[list[float]] = []
     last_progress, success, reason = time.monotonic(), False, ""
     reports: dict[int, dict] = {}
+    terms: dict[int, dict] = {}
     while True:
         state = client.bridge_state(since_step=len(path))
         new = state.path.tolist() if state.path is not None else []
@@ -144,7 +169,11 @@ def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, reco
                                   "precision": rep.precision,
                                   "epistemic": rep.epistemic.mean(1).tolist(),
                                   "extrinsic": rep.extrinsic.mean(1).tolist(),
-                                  "G": rep.G.tolist(), "timings_ms": rep.timings_ms}
+                                  "G": rep.G.tolist(), "world_model": rep.world_model,
+                                  "plan_id": rep.plan.plan_id if rep.plan else "",
+                                  "timings_ms": rep.timings_ms}
+                terms[rep.n] = {"candidates": rep.candidates, "epistemic": rep.epistemic,
+                                "extrinsic": rep.extrinsic}
             elif rep.status in ("waiting", "error"):
                 reason = rep.reason
         except (TimeoutError, RuntimeError) as exc:
@@ -161,6 +190,11 @@ def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, reco
         time.sleep(poll_s)
     client.reset_episode(spec.episode + 1)  # stops the robot: the plan belongs to the old episode
     steps = int(path[-1][0]) if path else 0
+    # the sim's true pose at each decision (the step its observation was taken)
+    at = {int(p[0]): [float(v) for v in p[1:]] for p in path}
+    for r in reports.values():
+        r["pose"] = at.get(r["step"])
+    order = sorted(reports)
     return TrialResult(spec, success, steps, int(state.collisions), len(reports),
-                       time.monotonic() - t0, path, [reports[k] for k in sorted(reports)],
-                       "" if success else reason)
+                       time.monotonic() - t0, path, [reports[k] for k in order],
+                       [terms[k] for k in order], "" if success else reason)

@@ -50,10 +50,12 @@ class Client:
                 raise TimeoutError(f"services not alive after {timeout:.0f} s: {missing}")
             time.sleep(0.1)
 
-    def set_goal(self, rgb: np.ndarray, name: str = "", confirm: float = 5.0) -> protocol.Goal:
-        """Publish goal image ``rgb`` (H, W, 3); confirm the selector holds it (if one runs)."""
+    def set_goal(self, rgb: np.ndarray, name: str = "", confirm: float = 5.0,
+                 truth: protocol.GoalTruth | None = None) -> protocol.Goal:
+        """Publish goal image ``rgb`` (H, W, 3); confirm the selector holds it (if one runs).
+        ``truth``: sim only, for the bounds (``eval nav``)."""
         goal = protocol.Goal(image=protocol.Image.from_array(rgb, "png"), name=name,
-                             stamp=time.time())
+                             stamp=time.time(), truth=truth)
         deadline = time.monotonic() + confirm
         while True:
             self.pub_goal.put(goal.encode())

@@ -1,0 +1,187 @@
+"""The bounds beside every navigation result (issue 9): the same diffusion candidates, the same
+selector, only the scoring differs.
+
+A bound answers exactly what the world model answers — per-step epistemic and extrinsic terms,
+two (n, T_F) arrays — so the selector combines and picks with them unchanged
+(``aifnav.models.efe``: G = −mean_τ epistemic + (1/σ²) mean_τ extrinsic, argmin).
+``services/worldmodel/scorer.py`` serves them on the world model's key.
+
+- ``random``: extrinsic u_i ~ U(0, 1), one constant per candidate, epistemic 0, drawn from the
+  request's seed. Then G_i = (1/σ²) u_i with 1/σ² > 0 (mode ``full`` or ``only-extrinsic``), so
+  argmin G is the argmin of n i.i.d. uniforms: each candidate with probability 1/n, a uniform pick
+  (mode ``only-epistemic`` would make every G 0 and always pick candidate 0).
+- ``oracle`` (sim only; a bound, never a method): each candidate is driven in the bound's own
+  MuJoCo room (the default Create 3 contact model, no rendering) from the robot's true pose, the
+  request's prefix first. Extrinsic at step τ = the free-floor shortest-path distance of the pose
+  to the goal pose, heading folded in (``sim.geodesic.GoalDistance``), plus ``collision_m`` per
+  contact onset so far; 0 from the step the goal area is first entered (the trial ends there).
+  Epistemic 0, so G ranks by the mean cost over the candidate's T_F steps.
+- ``render`` ("perfect imagination"): the camera rendered along each candidate's true path, and
+  the paper's terms on those frames (``eval.truth.rendered_terms``, as ``eval rank`` computes
+  them): extrinsic MSE(f(o_τ), f(o_g)) with the feature encoder, epistemic KL[q ‖ p] while the
+  world model filters the rendered frames from its belief at the decision. The selector combines
+  them with the paper's precision schedule.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from aifnav.eval.truth import rendered_terms, rollout
+from aifnav.sim import patterns
+from aifnav.sim.geodesic import GoalDistance
+from aifnav.sim.robot import Pose
+
+
+@dataclass
+class Decision:
+    """One EFE request as a bound sees it, with the sim's truth beside it."""
+
+    candidates: np.ndarray  # (n, T_F, 2) future actions
+    prefix: np.ndarray  # (P, 2) executed from ``pose`` before the candidates start; not scored
+    seed: int | None = None
+    pose: Pose | None = None  # the robot's true pose where the prefix starts (oracle, render)
+    goal: Pose | None = None  # the goal image's true pose (oracle)
+    room: str = "main"  # the room variant the robot drives in (oracle, render)
+    belief: object = None  # render: the world model's belief at the same step
+    goal_feature: torch.Tensor | None = None  # render: f(o_g)
+
+
+def _actions(d: Decision) -> np.ndarray:
+    """(n, P + T_F, 2): the prefix, then each candidate."""
+    c = np.asarray(d.candidates, np.float32)
+    p = np.asarray(d.prefix, np.float32).reshape(-1, 2)
+    return np.concatenate([np.broadcast_to(p, (len(c), *p.shape)), c], axis=1)
+
+
+class Rooms:
+    """One room per variant, made on first use (on the thread that uses it: its EGL context)."""
+
+    def __init__(self, camera_hw: tuple[int, int] | None = None) -> None:
+        self.camera_hw = camera_hw
+        self._rooms: dict = {}
+
+    def __call__(self, variant: str):
+        if variant not in self._rooms:
+            from aifnav.sim.room import Room
+
+            kw = {} if self.camera_hw is None else {"camera_hw": self.camera_hw}
+            self._rooms[variant] = Room(variant, **kw)
+        return self._rooms[variant]
+
+    def close(self) -> None:
+        for room in self._rooms.values():
+            room.close()
+        self._rooms.clear()
+
+
+def place(room, pose: Pose) -> Pose:
+    """A pose ``room.reset`` accepts at most 1 mm from ``pose``: a true pose read back as float32
+    can sit a hair inside the obstacle the robot stopped against."""
+    for eps in (0.0, 1e-4, 3e-4, 1e-3):
+        for a in (np.arange(8) * math.pi / 4 if eps else [0.0]):
+            p = (pose[0] + eps * math.cos(a), pose[1] + eps * math.sin(a), pose[2])
+            if not room.query.colliders(p):
+                return p
+    raise ValueError(f"true pose {tuple(round(v, 4) for v in pose)} is in collision")
+
+
+class RandomBound:
+    kind = "random"
+    needs_truth = False
+    needs_belief = False
+
+    def __init__(self, seed: int = 0) -> None:
+        self.seed = seed
+
+    def score(self, d: Decision) -> tuple[np.ndarray, np.ndarray]:
+        n, t = np.asarray(d.candidates).shape[:2]
+        rng = np.random.default_rng(None if d.seed is None else [self.seed, d.seed % 2**63])
+        ext = np.repeat(rng.random(n)[:, None], t, axis=1).astype(np.float32)
+        return np.zeros((n, t), np.float32), ext
+
+
+class OracleBound:
+    kind = "oracle"
+    needs_truth = True
+    needs_belief = False
+
+    def __init__(self, collision_m: float = 1.0, res: float = 0.1,
+                 clearance: float = 0.04) -> None:
+        """``res``, ``clearance``: the free-floor grid, as ``eval rank`` scores progress."""
+        self.collision_m, self.res, self.clearance = collision_m, res, clearance
+        self.rooms = Rooms()
+        self._fields: dict = {}
+
+    def distance(self, variant: str, goal: Pose) -> GoalDistance:
+        key = (variant, tuple(round(float(v), 6) for v in goal))
+        if key not in self._fields:
+            free = self.rooms(variant).free_grid(self.res, self.clearance)
+            self._fields[key] = GoalDistance(free, self.res, goal)
+        return self._fields[key]
+
+    def cost(self, poses: np.ndarray, onsets: np.ndarray, goal: Pose, dist) -> np.ndarray:
+        """(T,) cost-to-go after each step: path distance + collision_m × onsets so far, 0 from
+        the first step inside the goal area."""
+        reached = np.maximum.accumulate([patterns.in_pose_area(tuple(p), goal) for p in poses])
+        d = np.asarray([dist(tuple(p)) for p in poses]) + self.collision_m * np.cumsum(onsets)
+        return np.where(reached, 0.0, d)
+
+    def score(self, d: Decision) -> tuple[np.ndarray, np.ndarray]:
+        if d.pose is None or d.goal is None:
+            raise ValueError("the oracle needs the robot's and the goal's true poses")
+        room, dist = self.rooms(d.room), self.distance(d.room, d.goal)
+        start, p = place(room, d.pose), len(d.prefix)
+        ext = np.stack([self.cost(r.poses, r.onsets, d.goal, dist)
+                        for r in (rollout(room, start, a) for a in _actions(d))])
+        n, t = np.asarray(d.candidates).shape[:2]
+        return np.zeros((n, t), np.float32), ext[:, p:].astype(np.float32)
+
+    def close(self) -> None:
+        self.rooms.close()
+
+
+class RenderBound:
+    kind = "render"
+    needs_truth = True
+    needs_belief = True
+
+    def __init__(self, engine) -> None:
+        """``engine``: the world model and f (``models.worldmodel.engine.Engine``)."""
+        if engine.stride != 1:
+            raise ValueError(f"the render bound filters every rendered frame: it needs a world "
+                             f"model of step_stride 1, got {engine.stride}")
+        self.engine = engine
+        self.rooms = Rooms()
+
+    def score(self, d: Decision) -> tuple[np.ndarray, np.ndarray]:
+        if d.pose is None or d.belief is None or d.goal_feature is None:
+            raise ValueError("the render bound needs the true pose, the belief and f(o_g)")
+        room, p = self.rooms(d.room), len(d.prefix)
+        start, acts = place(room, d.pose), _actions(d)
+        frames = np.stack([rollout(room, start, a, self.engine.hw).frames for a in acts])
+        with torch.inference_mode():
+            epi, ext = rendered_terms(self.engine.model, self.engine.feature_net, d.belief, acts,
+                                      frames, d.goal_feature, 0 if d.seed is None else d.seed)
+        return (epi[:, p:].cpu().numpy().astype(np.float32),
+                ext[:, p:].cpu().numpy().astype(np.float32))
+
+    def close(self) -> None:
+        self.rooms.close()
+
+
+BOUNDS = {"random": RandomBound, "oracle": OracleBound, "render": RenderBound}
+
+
+def build_bound(kind: str, engine=None, seed: int = 0):
+    if kind not in BOUNDS:
+        raise ValueError(f"kind must be one of {tuple(BOUNDS)}, got {kind!r}")
+    if kind == "render":
+        if engine is None:
+            raise ValueError("kind 'render' needs a world model engine")
+        return RenderBound(engine)
+    return RandomBound(seed) if kind == "random" else OracleBound()

@@ -1,0 +1,76 @@
+"""What candidates really do in the sim: drive them from a true pose, render what the camera sees
+along the way, and the paper's EFE terms on those frames (``eval rank``, the bounds of
+``eval nav``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from aifnav.data.dataset import resize
+from aifnav.models.worldmodel.feature import feature_mse
+from aifnav.models.worldmodel.stride import chunk_actions, stride_of
+from aifnav.sim.robot import Pose
+
+
+@dataclass
+class Rollout:
+    """One action sequence driven in the sim, one row per step."""
+
+    poses: np.ndarray  # (T, 3) true pose after each step
+    onsets: np.ndarray  # (T,) contact onsets in each step (0 or 1)
+    frames: np.ndarray | None  # (T, h, w, 3) uint8 rendered after each step; None: not asked
+
+
+def rollout(room, pose: Pose, actions: np.ndarray, hw: tuple[int, int] | None = None) -> Rollout:
+    """Reset ``room`` to ``pose`` and drive ``actions`` (T, 2); with ``hw``, render after every
+    step and shrink as the dataset was (``dataset.resize``)."""
+    room.reset(pose)
+    poses, onsets, frames = [], [], []
+    for v, w in np.asarray(actions, np.float64).reshape(-1, 2):
+        onsets.append(room.step(float(v), float(w)))
+        poses.append(room.pose)
+        if hw is not None:
+            frames.append(resize(room.render(), hw))
+    return Rollout(np.asarray(poses, np.float64).reshape(-1, 3), np.asarray(onsets, np.int64),
+                   np.stack(frames) if hw is not None and frames else None)
+
+
+def drive(room, pose, actions, hw) -> tuple[np.ndarray, tuple, int]:
+    """Frames (T, h, w, 3) after each step of ``actions`` (T, 2) from ``pose``, the end pose and
+    the collision onsets on the way."""
+    r = rollout(room, pose, actions, hw)
+    return r.frames, room.pose, int(r.onsets.sum())
+
+
+def to_tensor(frames: np.ndarray) -> torch.Tensor:
+    """(…, H, W, 3) uint8 → (…, 3, H, W) float in [0, 1]."""
+    x = torch.from_numpy(np.ascontiguousarray(frames)).float().div_(255.0)
+    return x.movedim(-1, -3)
+
+
+@torch.no_grad()
+def rendered_terms(model, feature, belief, actions: np.ndarray, frames: np.ndarray,
+                   goal_f: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The EFE terms on rendered frames, per step: epistemic KL[q(s^l | d^l, o) ‖ p(s^l | d^l)]
+    while the model filters ``frames`` (C, T, h, w, 3) with ``actions`` (C, T, 2) from
+    ``belief``, and extrinsic MSE(f(o_τ), f(o_g)). → epistemic (C, T // k) per model step and
+    extrinsic (C, T) per control step: a strided model (k > 1) filters every k-th rendered frame
+    with the chunk means of the actions."""
+    device = goal_f.device
+    c, t = np.asarray(actions).shape[:2]
+    images = to_tensor(frames).to(device)  # (C, T, 3, H, W)
+    ext = feature_mse(feature(images.flatten(0, 1)), goal_f.view(1, -1)).view(c, t)
+    gen = torch.Generator(device=device).manual_seed(int(seed))
+    stride = stride_of(model)
+    b = belief.repeat(c)
+    acts = chunk_actions(torch.as_tensor(np.asarray(actions), dtype=torch.float32,
+                                         device=device), stride)
+    kls = []
+    for k in range(t // stride):
+        b, st = model.observe(b, acts[:, k], images[:, (k + 1) * stride - 1], gen)
+        kls.append(st["kl_l"])
+    return torch.stack(kls, 1), ext

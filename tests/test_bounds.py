@@ -1,0 +1,231 @@
+"""The bounds of ``eval nav`` (random pick, ground-truth oracle, perfect imagination) as the
+world model's stand-in over real Zenoh, beside the sim bridge and the selector."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import time
+
+import numpy as np
+import pytest
+from conftest import wait_alive
+from worldmodel_util import tiny_engine
+
+from aifnav import protocol, transport
+from aifnav.eval import nav, rank
+from aifnav.eval.bounds import Decision, OracleBound, build_bound
+from aifnav.eval.truth import rendered_terms, rollout
+from aifnav.models import efe
+from aifnav.sim.room import Room
+from aifnav.stack import METHODS, Stack
+from services.robot_bridge.service import Bridge, BridgeConfig
+from services.robot_bridge.sim import SimBackend
+from services.selector.service import Selector, SelectorConfig
+from services.worldmodel.scorer import BoundService
+
+WALL = (1.5, 0.8, -math.pi / 2)  # 0.8 m from the entrance wall (y = 0), facing it
+GOAL = (1.5, 2.0, math.pi / 2)  # behind the robot at WALL
+FREE = (2.8, 1.2, 0.0)  # open floor
+
+
+def _commands(*segments) -> np.ndarray:
+    """(T, 2) from (steps, v, w) segments."""
+    return np.concatenate([np.tile([[v, w]], (k, 1)) for k, v, w in segments]).astype(np.float32)
+
+
+TOWARD = _commands((16, 0.0, 1.0), (16, 0.3, 0.0))  # turn round (3.2 rad), drive 0.96 m north
+INTO_WALL = _commands((32, 0.3, 0.0))  # straight on into the entrance wall
+AWAY = _commands((8, 0.0, 1.0), (24, 0.3, 0.0))  # turn to the east, drive 1.4 m east
+
+
+def _goal(pose, truth_pose=None, room="main") -> protocol.Goal:
+    truth_pose = truth_pose or pose
+    with Room() as r:
+        r.reset(pose)
+        image = r.render()
+    return protocol.Goal(image=protocol.Image.from_array(image, "png"), name="test",
+                         stamp=time.time(), truth=protocol.GoalTruth(
+                             pose=protocol.Pose2D(x=truth_pose[0], y=truth_pose[1],
+                                                  yaw=truth_pose[2]), room=room))
+
+
+def _efe(session, candidates, timeout=60.0, **kw) -> protocol.EfeReply:
+    req = protocol.EfeRequest(candidates=np.asarray(candidates, np.float32), M=1, N=1, **kw)
+    return transport.request(session, protocol.key_efe(), req, protocol.EfeReply, timeout)
+
+
+def _reset(session, pose, episode):
+    req = protocol.BridgeResetRequest(pose=protocol.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]),
+                                      episode=episode)
+    return transport.request(session, protocol.key_bridge_reset(), req, protocol.Observation,
+                             10.0)
+
+
+@pytest.fixture
+def bridged(zenoh_pair):
+    """A lockstep sim bridge on one peer; ``start(kind, engine)`` a bound on the same peer."""
+    a, b, ep = zenoh_pair
+    backend = SimBackend(start=FREE)
+    bridge = Bridge(a, backend, BridgeConfig(backend="sim", lockstep=True)).start()
+    services = []
+
+    def start(kind, engine=None):
+        svc = BoundService(a, build_bound(kind, engine), engine=engine).start()
+        services.append(svc)
+        wait_alive(b, protocol.key_alive("tb4", "worldmodel", f"bound-{kind}"))
+        return svc
+
+    yield a, b, ep, start
+    for svc in services:
+        svc.close()
+    bridge.close()
+    backend.close()
+
+
+def test_oracle_ranks_toward_the_goal_above_away_and_into_the_wall(bridged):
+    a, b, _, start = bridged
+    start("oracle")
+    b.put(protocol.key_goal(), _goal(GOAL).encode())
+    _reset(b, WALL, episode=3)
+    rep = _efe(b, [AWAY, INTO_WALL, TOWARD], min_belief_step=0, episode=3)
+    assert rep.world_model == "bound-oracle" and rep.extrinsic.shape == (3, 32)
+    assert (rep.epistemic == 0).all()
+    away, wall, toward = rep.extrinsic.mean(1)
+    assert toward < away and toward < wall, rep.extrinsic.mean(1)
+    assert rep.extrinsic[2, -1] == 0.0  # the goal area is entered: nothing left to go
+    assert efe.select(efe.combine(rep.epistemic, rep.extrinsic, 0)) == 2
+
+
+def test_oracle_collisions_cost_and_a_prefix_is_driven_first():
+    bound = OracleBound()
+    with Room() as room:
+        ahead = rollout(room, WALL, _commands((4, 0.3, 0.0))).poses[-1]
+    # the same candidates from where a 4-step prefix leaves the robot, or with the prefix
+    cand = np.stack([TOWARD, INTO_WALL])
+    d_prefix = Decision(cand, _commands((4, 0.3, 0.0)), pose=WALL, goal=GOAL)
+    d_after = Decision(cand, np.zeros((0, 2)), pose=tuple(ahead), goal=GOAL)
+    _, with_prefix = bound.score(d_prefix)
+    _, after = bound.score(d_after)
+    assert with_prefix.shape == (2, 32) and np.allclose(with_prefix, after, atol=1e-5)
+    free = OracleBound(collision_m=0.0).score(d_after)[1]
+    assert (after[1] - free[1] >= 0).all() and after[1, -1] - free[1, -1] >= 1.0  # one bump
+    bound.close()
+
+
+def test_random_is_a_uniform_pick_seeded_by_the_request(bridged):
+    a, b, _, start = bridged
+    start("random")
+    cand = np.zeros((8, 16, 2), np.float32)
+    picks = []
+    for seed in range(400):
+        rep = _efe(b, cand, seed=seed)
+        assert (rep.epistemic == 0).all() and np.ptp(rep.extrinsic, axis=1).max() == 0
+        picks.append(efe.select(efe.combine(rep.epistemic, rep.extrinsic, seed % 30)))
+    counts = np.bincount(picks, minlength=8)
+    assert counts.min() >= 25 and counts.max() <= 78, counts  # 50 ± 4 sd each
+    again = _efe(b, cand, seed=7)
+    assert efe.select(efe.combine(again.epistemic, again.extrinsic, 0)) == picks[7]
+
+
+def test_render_terms_are_rank_rendered_terms_from_the_true_pose(bridged):
+    a, b, _, start = bridged
+    engine = tiny_engine()
+    svc = start("render", engine)
+    goal = _goal(GOAL)
+    b.put(protocol.key_goal(), goal.encode())
+    _reset(b, FREE, episode=4)
+    cand = np.stack([_commands((8, 0.3, 0.0)), _commands((8, 0.0, 1.0)),
+                     _commands((8, 0.2, -0.5))])
+    rep = _efe(b, cand, seed=5, min_belief_step=0, episode=4)
+    assert rep.world_model == "bound-render" and rep.belief_step == 0
+    assert rep.epistemic.shape == rep.extrinsic.shape == (3, 8)
+    # eval rank's computation: drive from the pose, render, the terms on those frames
+    with Room() as room:
+        frames = np.stack([rank.drive(room, FREE, c, engine.hw)[0] for c in cand])
+    goal_f = engine.feature(goal.image.to_array())
+    epi, ext = rendered_terms(engine.model, engine.feature_net, svc.belief, cand, frames, goal_f,
+                              5)
+    assert np.allclose(rep.extrinsic, ext.numpy(), atol=1e-5)
+    assert np.allclose(rep.epistemic, epi.numpy(), atol=1e-5)
+    assert (rep.epistemic >= 0).all() and np.ptp(rep.extrinsic.mean(1)) > 0
+
+
+def test_bounds_refuse_without_the_goal_truth(bridged):
+    a, b, _, start = bridged
+    start("oracle")
+    goal = _goal(GOAL).model_copy(update={"truth": None})
+    b.put(protocol.key_goal(), goal.encode())
+    _reset(b, WALL, episode=5)
+    with pytest.raises(transport.RemoteError, match="Goal.truth"):
+        _efe(b, [TOWARD], min_belief_step=0, episode=5)
+
+
+def test_the_stack_starts_a_bound_in_the_world_models_place(tmp_path):
+    cmds = {k: Stack(METHODS[k], tmp_path).commands()["worldmodel"]
+            for k in ("ours", "random", "oracle", "render")}
+    assert cmds["ours"][:2] == ["serve", "worldmodel"]
+    for kind in ("random", "oracle", "render"):
+        assert cmds[kind][:4] == ["serve", "bound", "--kind", kind]
+        assert ("--checkpoint" in cmds[kind]) == (kind == "render")
+
+
+# ------------------------------------------------------------------ one trial through eval nav
+
+
+class StandInPolicy:
+    """Three fixed candidates of 16 steps: forward, a left arc, a right arc."""
+
+    def __init__(self, session):
+        cand = np.zeros((3, 2 + 16, 2), np.float32)
+        cand[:, 2:] = np.asarray([[0.2, 0.0], [0.15, 0.6], [0.15, -0.6]])[:, None]
+        reply = protocol.ProposeReply(candidates=cand, policy_kind="stand-in", infer_ms=1.0)
+
+        def propose(q):
+            q.reply(q.key_expr, reply.encode())
+
+        self.decls = [session.declare_queryable(protocol.key_propose(), propose),
+                      transport.declare_alive(session, "tb4", "policy", "stand-in")]
+
+    def close(self):
+        for d in self.decls:
+            d.undeclare()
+
+
+def _nav_args(argv):
+    parser = argparse.ArgumentParser()
+    nav.add_args(parser)
+    return parser.parse_args(argv)
+
+
+@pytest.mark.parametrize("kind", ["random", "oracle", "render"])
+def test_one_lockstep_trial_per_bound_through_eval_nav(bridged, kind, tmp_path):
+    a, b, ep, start = bridged
+    engine = tiny_engine() if kind == "render" else None
+    start(kind, engine)
+    policy = StandInPolicy(b)
+    selector = Selector(a, SelectorConfig(M=1, N=1, seed=0, efe_timeout=120)).start()
+    old = signal.getsignal(signal.SIGTERM)
+    try:
+        args = _nav_args(["--method", kind, "--trials", "1", "--limit", "1", "--max-steps", "8",
+                          "--out", str(tmp_path), "--connect", ep, "--mode", "client",
+                          "--no-multicast-scouting"])
+        assert nav.run(args) == 0
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        selector.close()
+        policy.close()
+    out = tmp_path / f"{kind}-main"
+    row = json.loads((out / "trials.jsonl").read_text().splitlines()[0])
+    assert row["method"] == kind and row["steps"] >= 8 and row["decisions"] >= 1
+    first = row["reports"][0]
+    assert first["world_model"] == f"bound-{kind}" and first["step"] == 0
+    assert np.allclose(first["pose"], [1.6, 3.9, -1.75], atol=1e-5)  # case 1 starts at pattern 1
+    assert len(first["epistemic"]) == len(first["extrinsic"]) == len(first["G"]) == 3
+    arrays = np.load(out / "decisions" / "case_1_0.npz")
+    d = len(row["reports"])
+    assert arrays["candidates"].shape == (d, 3, 18, 2) and arrays["extrinsic"].shape == (d, 3, 16)
+    assert arrays["chosen"][0] == first["chosen"] and arrays["pose"].shape == (d, 3)
+    assert nav.BOUNDS[kind] in (tmp_path / "table-main.md").read_text()
