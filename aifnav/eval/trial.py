@@ -154,9 +154,17 @@ def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, reco
     last_progress, success, reason = time.monotonic(), False, ""
     reports: dict[int, dict] = {}
     terms: dict[int, dict] = {}
+    collisions = 0
     while True:
-        state = client.bridge_state(since_step=len(path))
-        new = state.path.tolist() if state.path is not None else []
+        try:
+            state = client.bridge_state(since_step=len(path))
+        except TimeoutError as exc:
+            # a lockstep bridge stepping flat out on a loaded machine can hold its sim lock past
+            # the query's timeout: ask again (a bridge that is really gone trips stall_s below)
+            state, reason = None, str(exc)
+        new = state.path.tolist() if state is not None and state.path is not None else []
+        if state is not None:
+            collisions = int(state.collisions)
         if new:
             last_progress = time.monotonic()
         path.extend(new)
@@ -195,6 +203,6 @@ def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, reco
     for r in reports.values():
         r["pose"] = at.get(r["step"])
     order = sorted(reports)
-    return TrialResult(spec, success, steps, int(state.collisions), len(reports),
+    return TrialResult(spec, success, steps, collisions, len(reports),
                        time.monotonic() - t0, path, [reports[k] for k in order],
                        [terms[k] for k in order], "" if success else reason)
