@@ -38,6 +38,7 @@ class StackSpec:
     models: Path = MODELS
     seed: int = 0
     bound: str | None = None
+    lease_ms: int | None = None  # the link lease every session advertises (None: the preset's)
     extra: dict[str, list[str]] = field(default_factory=dict)  # service → extra flags
 
     def with_(self, models: str | Path | None = None, **changes) -> StackSpec:
@@ -108,6 +109,8 @@ class Stack:
             "selector": ["serve", "selector", "--mode", s.mode, "--robot", s.robot,
                          "--seed", str(s.seed), *sampling, *self._zenoh()],
         }
+        if s.lease_ms is not None:
+            cmds = {name: [*cmd, "--lease-ms", str(s.lease_ms)] for name, cmd in cmds.items()}
         for name, flags in s.extra.items():
             cmds[name] = cmds[name] + list(flags)
         return cmds

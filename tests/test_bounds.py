@@ -170,6 +170,8 @@ def test_the_stack_starts_a_bound_in_the_world_models_place(tmp_path):
     for kind in ("random", "oracle", "render"):
         assert cmds[kind][:4] == ["serve", "bound", "--kind", kind]
         assert ("--checkpoint" in cmds[kind]) == (kind == "render")
+    leased = Stack(METHODS["oracle"].with_(lease_ms=3000), tmp_path).commands()
+    assert all(cmd[-2:] == ["--lease-ms", "3000"] for cmd in leased.values())
 
 
 # ------------------------------------------------------------------ one trial through eval nav
@@ -229,3 +231,14 @@ def test_one_lockstep_trial_per_bound_through_eval_nav(bridged, kind, tmp_path):
     assert arrays["candidates"].shape == (d, 3, 18, 2) and arrays["extrinsic"].shape == (d, 3, 16)
     assert arrays["chosen"][0] == first["chosen"] and arrays["pose"].shape == (d, 3)
     assert nav.BOUNDS[kind] in (tmp_path / "table-main.md").read_text()
+
+
+def test_a_query_of_an_episode_that_is_over_is_refused_at_once(bridged):
+    a, b, _, start = bridged
+    start("random")
+    _reset(b, FREE, episode=6)
+    _reset(b, FREE, episode=7)  # episode 6 is over before its step 5 ever came
+    t0 = time.monotonic()
+    with pytest.raises(transport.RemoteError, match="episode 6 is over"):
+        _efe(b, [TOWARD], min_belief_step=5, episode=6)
+    assert time.monotonic() - t0 < 5.0

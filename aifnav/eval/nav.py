@@ -33,7 +33,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm import tqdm
 
-from aifnav import protocol, transport
+from aifnav import presets, protocol, transport
 from aifnav.eval.trial import TrialRecorder, TrialSpec, decision_arrays, render_goal, run_trial
 from aifnav.sim import patterns as pt
 from aifnav.sim.plot import draw_room
@@ -208,8 +208,12 @@ def run(args: argparse.Namespace) -> int:
     # SIGTERM unwinds like Ctrl-C, so a launched stack is shut down with us, not orphaned.
     signal.signal(signal.SIGTERM, _interrupt)
     if args.launch and todo:
+        # --lease-ms reaches the launched services too: on a machine loaded past its cores a
+        # starved service drops out of a 300 ms lease and aborts the plan running (lockstep
+        # evaluation needs no dead-man)
+        lease = None if args.lease_ms == presets.ZENOH_LEASE_MS else args.lease_ms
         spec = STACKS[args.method].with_(robot=args.robot, M=args.M, N=args.N, seed=args.seed,
-                                         models=args.models)
+                                         models=args.models, lease_ms=lease)
         stack = Stack(spec, out / "logs").start()
         args.connect, args.mode, args.no_multicast_scouting = [stack.endpoint], "client", True
     session, client = open_client(args)

@@ -190,6 +190,11 @@ class BoundService:
         the world model does: in lockstep nothing would come until a plan runs)."""
         keep = []
         for deadline, query, req in self.pending:
+            if req.episode is not None and req.episode in self.gate.retired:
+                # its trial is over: waiting out the deadline would only hold up the next one
+                self._answer_err(query, f"EfeRequest.episode: episode {req.episode} is over "
+                                        f"(now {self.gate.current})")
+                continue
             fresh = self.gate.current is None
             same = req.episode is None or req.episode == self.gate.current
             if not fresh and not (same and self.step >= req.min_belief_step):
