@@ -15,7 +15,7 @@ from aifnav.models.worldmodel.engine import Engine
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@pytest.mark.parametrize("name", ["mtrssm", "mtrssm-norm-head"])
+@pytest.mark.parametrize("name", ["mtrssm", "mtrssm-norm-head", "mtrssm-stride-bump"])
 def test_channels_last_engine_equals_nchw(name):
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 255, (3, 240, 320, 3), dtype=np.uint8)

@@ -165,7 +165,8 @@ def test_overshoot_prior_grad_decides_whether_open_loop_terms_reach_the_prior(pr
     assert model.f_l.lin.weight.grad[:, -2:].abs().sum() > 0  # the transition learns either way
 
 
-@pytest.mark.parametrize("name", ["mtrssm-norm-head", "mtrssm-overshoot"])
+@pytest.mark.parametrize("name", ["mtrssm-norm-head", "mtrssm-overshoot", "mtrssm-stride",
+                                  "mtrssm-stride-bump"])
 def test_committed_option_checkpoints_load_and_can_resume(name):
     from pathlib import Path
 
@@ -175,6 +176,8 @@ def test_committed_option_checkpoints_load_and_can_resume(name):
     model = load_world_model(path)
     assert model.cfg.action_norm and model.cfg.extrinsic_source == "head"
     assert model.cfg.overshoot == (16 if name == "mtrssm-overshoot" else 0)
+    assert model.cfg.step_stride == (4 if "stride" in name else 1)
+    assert (model.bump_head is not None) == name.endswith("bump")
     opt = torch.optim.Adam(model.parameters(), lr=1e-3, eps=1e-6)
     load_optimizer(path, opt)  # the state a later session resumes from
     assert len(opt.state) == len(list(model.parameters()))
