@@ -30,7 +30,11 @@ def test_channels_last_engine_equals_nchw(name):
         for k, fr in enumerate(frames):
             b = eng.observe(b, (0.1 * k, -0.2), fr)
         goal = eng.feature(frames[0])
-        out.append((b.d_l.clone(), *eng.efe(b, cand, goal, 2, 2, seed=7)))
+        state = b.belief if hasattr(b, "belief") else b  # a strided model's StridedBelief
+        out.append((state.d_l.clone(), *eng.efe(b, cand, goal, 2, 2, seed=7, with_bump=True)))
     torch.testing.assert_close(out[0][0], out[1][0], rtol=1e-5, atol=1e-6)
+    assert (out[0][3] is not None) == name.endswith("bump")  # the bump term, from its head
     for a, b in zip(out[0][1:], out[1][1:], strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+        assert (a is None) == (b is None)
+        if a is not None:
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
