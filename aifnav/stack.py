@@ -60,6 +60,7 @@ METHODS: dict[str, StackSpec] = {
     "random": StackSpec(bound="random"),
     "oracle": StackSpec(bound="oracle"),
     "render": StackSpec(bound="render"),
+    "render-extrinsic": StackSpec(bound="render", mode="only-extrinsic"),
 }
 
 

@@ -15,7 +15,8 @@ terms) go to ``decisions/case_<case>_<trial>.npz`` beside it. A rerun skips fini
 
 Bounds (``--method random|oracle|render``, sim only; ``aifnav.eval.bounds``): the same candidates
 and the same selector, scored by a uniform pick, by ground truth, or by the paper's terms on
-frames rendered along the true paths. ``<out>/table-<setting>.md`` holds every method run under
+frames rendered along the true paths (``render-extrinsic``: the extrinsic term alone, the
+selector in mode only-extrinsic). ``<out>/table-<setting>.md`` holds every method run under
 ``--out`` for that setting, the bounds beside them.
 """
 
@@ -48,10 +49,11 @@ from services.client.service import open_client
 log = logging.getLogger("aifnav.eval.nav")
 
 METHODS = ("ours", "only-extrinsic", "only-epistemic", "rssm", "gsp", "cem",
-           "random", "oracle", "render")
+           "random", "oracle", "render", "render-extrinsic")
 # the bounds, as every table labels them (never methods: they read the sim's truth)
 BOUNDS = {"random": "bound: random pick among the candidates",
           "render": "bound: paper's EFE on rendered frames (perfect imagination)",
+          "render-extrinsic": "bound: the extrinsic term alone on rendered frames",
           "oracle": "bound: ground-truth shortest-path scoring"}
 SETTINGS = ("main", "random", "unseen")
 
