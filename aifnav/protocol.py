@@ -349,7 +349,11 @@ class Observation(Message):
     # which is what the world model's transition d^l_t = f(z_{t-1}, s^h_t, a_{t-1}) consumes.
     action: tuple[float, float] = (0.0, 0.0)
     collision: bool = False
+    # the plan whose step ran during the step that ended with this frame ('' = none: idle)
     plan_id: str = Field(default="", max_length=MAX_ID_CHARS)
+    # the bridge's clock stands still while no plan runs (the sim in lockstep, for evaluation):
+    # a decision then costs the robot no time, so the selector need not plan ahead of the plan end
+    lockstep: bool = False
 
 
 class Plan(Message):
@@ -361,6 +365,10 @@ class Plan(Message):
     actions: NDArray  # (T_a, 2) linear m/s, angular rad/s
     dt: float = Field(default=0.2, gt=0.0, le=5.0)
     stamp: float = 0.0
+    # The plan this one follows (planned while it ran, scored from where it ends): while the
+    # bridge still plays that plan, this one is queued and starts at its end, never cutting it
+    # short; when that plan is over (or ''), this one replaces whatever plays at once.
+    after: str = Field(default="", max_length=MAX_ID_CHARS)
 
     def model_post_init(self, __context: Any) -> None:
         self.actions = _check_shape("actions", self.actions, (None, 2))

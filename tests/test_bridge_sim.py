@@ -12,6 +12,7 @@ import pytest
 from conftest import Heartbeats
 
 from aifnav import protocol, transport
+from services.robot_bridge.player import PlanPlayer
 from services.robot_bridge.service import Bridge, BridgeConfig
 from services.robot_bridge.sim import SimBackend
 
@@ -226,3 +227,76 @@ def test_restarted_bridge_rejoins_the_episode_the_heartbeat_names(zenoh_pair):
         backend.close()
 
 
+
+
+def test_a_plan_sent_early_plays_after_the_running_plan_never_cutting_it_short(sim_net):
+    """``Plan.after`` names the plan playing: the new plan waits for its end, then plays at once
+    (no idle step between); in lockstep too, while time is frozen mid-plan."""
+    bridge, b, obs, lockstep = sim_net
+    _reset(b, FREE)
+    first = protocol.Plan(plan_id="first", episode=1, actions=np.tile([[0.1, 0.0]], (10, 1)))
+    second = protocol.Plan(plan_id="second", episode=1, actions=np.tile([[0.0, 0.5]], (6, 1)),
+                           after="first")
+    if lockstep:  # freeze the first plan mid-way: the second arrives while it plays
+        bridge.player.lease_s = 1e-3
+        b.put(protocol.key_plan(), first.encode())
+        time.sleep(0.5)
+        frozen = _state(b)
+        assert frozen.plan_id == "first" and frozen.step < 10
+        b.put(protocol.key_plan(), second.encode())
+        time.sleep(0.3)
+        assert _state(b).plan_id == "first" and bridge.player.queued == "second"
+        bridge.player.lease_s = 0.3
+        beats = Heartbeats(b, episode=1)
+    else:
+        beats = Heartbeats(b, episode=1)
+        b.put(protocol.key_plan(), first.encode())
+        time.sleep(0.7)  # about 3 of its 10 steps
+        assert _state(b).plan_id == "first"
+        b.put(protocol.key_plan(), second.encode())
+        time.sleep(0.3)
+        assert _state(b).plan_id == "first" and bridge.player.queued == "second"
+    with beats:
+        deadline = time.monotonic() + 10
+        while _state(b).plan_active and time.monotonic() < deadline:
+            time.sleep(0.05)
+    st = _state(b, since=0)
+    ran = [o for o in obs if o.episode == 1 and o.step > 0]
+    while ran and not ran[0].plan_id:  # real time: idle until the first plan arrived
+        ran.pop(0)
+    assert [o.plan_id for o in ran[:17]] == ["first"] * 10 + ["second"] * 6 + [""][: len(ran) - 16]
+    assert np.allclose([o.action for o in ran[:16]], [(0.1, 0.0)] * 10 + [(0.0, 0.5)] * 6)
+    assert all(o.lockstep == lockstep for o in obs)
+    if lockstep:  # exactly the two plans' steps
+        assert st.step == 16
+        want = unicycle(unicycle(FREE, 0.1, 0.0, 0.2, 10), 0.0, 0.5, 0.2, 6)
+        assert st.pose.x == pytest.approx(want[0], abs=0.01)
+        assert math.remainder(st.pose.yaw - want[2], 2 * math.pi) == pytest.approx(0, abs=0.01)
+
+
+def test_player_queues_a_plan_after_the_one_playing_and_starts_it_at_its_end():
+    p = PlanPlayer()
+    p.load("a", np.tile([[0.1, 0.0]], (3, 1)), 0.2, start=10.0)
+    assert p.load("b", np.tile([[0.2, 0.0]], (2, 1)), 0.2, start=10.3, after="a")
+    assert p.due(10.59)[:2] == ("a", 2)  # the running plan keeps every step
+    assert p.due(10.6)[:2] == ("b", 0)  # the queued one from the running one's end time
+    assert p.due(10.99)[:2] == ("b", 1) and p.due(11.0) is None
+    # ``after`` not playing (ended, or never seen): replaces at once; no ``after``: a stop plan
+    # replaces the plan playing and the one queued
+    assert not p.load("c", np.zeros((2, 2)), 0.2, start=20.0, after="b")
+    assert p.due(20.0)[:2] == ("c", 0)
+    assert p.load("d", np.zeros((2, 2)), 0.2, start=20.1, after="c") and p.queued == "d"
+    assert not p.load("stop", np.zeros((1, 2)), 0.2, start=20.2)
+    assert p.plan_id == "stop" and p.queued == ""
+    # a plan whose wall-clock time has passed is over: nothing to queue behind
+    p.load("e", np.zeros((2, 2)), 0.2, start=30.0)
+    assert not p.load("f", np.zeros((2, 2)), 0.2, start=30.5, after="e")
+    # lockstep: a plan is over when its steps ran (finish), whatever the clock says
+    q = PlanPlayer(lockstep=True)
+    q.load("a", np.zeros((2, 2)), 0.2, start=0.0)
+    assert q.load("b", np.zeros((3, 2)), 0.2, start=99.0, after="a")
+    assert q.finish("a") and q.plan_id == "b" and q.step_at(2) is not None
+    assert not q.finish("b") and not q.active
+    q.load("a", np.zeros((2, 2)), 0.2, start=0.0)
+    q.load("b", np.zeros((3, 2)), 0.2, start=0.0, after="a")
+    assert q.abort() == "a" and q.queued == "" and not q.finish("a")

@@ -3,6 +3,8 @@ known candidates and known EFE terms through the real messages."""
 
 from __future__ import annotations
 
+import math
+import threading
 import time
 
 import numpy as np
@@ -10,6 +12,7 @@ import pytest
 
 from aifnav import protocol, transport
 from aifnav.models import efe
+from services.selector.overlap import Overlap, OverlapConfig
 from services.selector.service import Selector, SelectorConfig
 
 T_F, C = 64, 8
@@ -46,16 +49,24 @@ class StandIns:
         self.policy = [self.session.declare_queryable(protocol.key_propose(), propose),
                        transport.declare_alive(self.session, "tb4", "policy", "stand-in")]
 
-    def start_worldmodel(self):
-        def terms(q):
-            req = protocol.decode(protocol.EfeRequest, transport.payload_bytes(q))
-            self.efe_requests.append(req)
+    def start_worldmodel(self, delay: float = 0.0):
+        """``delay``: seconds each EFE reply takes (answered from a timer, not the callback)."""
+        def reply(q, req):
             v = req.candidates[:, :, 0].mean(1, keepdims=True)  # (n, 1)
             epi = np.repeat(2.0 - 5 * v, T_F, 1)  # high for slow candidates
             ext = np.repeat(1.0 - 3 * v, T_F, 1)  # low for fast candidates
             q.reply(q.key_expr, protocol.EfeReply(epistemic=epi, extrinsic=ext,
                                                   world_model="stand-in", belief_step=0,
                                                   infer_ms=2.0).encode())
+            q.drop()
+
+        def terms(q):
+            req = protocol.decode(protocol.EfeRequest, transport.payload_bytes(q))
+            self.efe_requests.append(req)
+            if delay:
+                threading.Timer(delay, reply, (q, req)).start()
+            else:
+                reply(q, req)
         self.wm = [self.session.declare_queryable(protocol.key_efe(), terms),
                    transport.declare_alive(self.session, "tb4", "worldmodel", "stand-in")]
 
@@ -102,11 +113,12 @@ def _report(b):
                              protocol.PlanReport, 3.0)
 
 
-def _obs(b, step, episode=0, plan_id=""):
-    """An observation as the bridge sends it: ``plan_id`` is the plan it is playing."""
+def _obs(b, step, episode=0, plan_id="", lockstep=True):
+    """An observation as the bridge sends it: ``plan_id`` is the plan it is playing; by default
+    the sim bridge in lockstep, as evaluation runs it (a decision costs the robot no time)."""
     b.put(protocol.key_obs(), protocol.Observation(
         episode=episode, step=step, stamp=0.0, image=_img(step), odom=protocol.Pose2D(
-            x=0, y=0, yaw=0), action=(0.1, 0.0), plan_id=plan_id).encode())
+            x=0, y=0, yaw=0), action=(0.1, 0.0), plan_id=plan_id, lockstep=lockstep).encode())
 
 
 @pytest.mark.parametrize("mode, expect", [("full", None), ("only-extrinsic", C - 1),
@@ -200,7 +212,7 @@ def test_plan_bookkeeping_counts_from_when_the_plan_starts_executing(net):
         pid = plans[0].plan_id
         start = 10
         for k in range(start + 1, decided_at + 32 + 4):  # past decided_at + 32, not start + 32
-            _obs(b, k, plan_id=pid)
+            _obs(b, k, plan_id=pid, lockstep=False)
         time.sleep(0.3)
         assert len(plans) == 1  # still running: no new decision
         stand.stop_worldmodel()
@@ -264,3 +276,115 @@ def test_a_restarted_selector_takes_the_goal_from_the_service_holding_it(net):
     finally:
         sel.close()
         holder.undeclare()
+
+
+# ---------------------------------------------------------------- planning while driving (#12)
+
+
+def test_the_lead_covers_a_high_quantile_of_the_recent_decision_times():
+    rule = Overlap(OverlapConfig(quantile=0.9, window=4, margin=0.25, margin_steps=1), dt=0.2,
+                   cap=32)
+    assert rule.lead(lockstep=False, horizon=64) == 1  # nothing measured yet: the margin alone
+    rule.record(0.5, work=64)  # from rest: T_F = 64 steps imagined, no prefix
+    # L = 5 steps ahead imagines 64 + 5 steps: 0.5 * 69 / 64 * 1.25 = 0.67 s -> 4 steps, + 1
+    assert rule.expected_s(69) == pytest.approx(0.5 * 69 / 64)
+    assert rule.lead(lockstep=False, horizon=64) == 5
+    assert 5 * 0.2 >= 1.25 * rule.expected_s(64 + 5)  # covers the decision it starts
+    for _ in range(3):
+        rule.record(0.6, work=64 + 8)  # decisions made ahead imagine the prefix too
+    q = float(np.quantile([0.5 * 64 / 64, 0.6 * 64 / 72, 0.6 * 64 / 72, 0.6 * 64 / 72], 0.9))
+    assert rule.expected_s(64) == pytest.approx(q)
+    lead = rule.lead(lockstep=False, horizon=64)
+    assert lead == math.ceil(rule.expected_s(64 + lead) * 1.25 / 0.2) + 1  # a fixed point
+    assert lead - 1 < math.ceil(rule.expected_s(64 + lead - 1) * 1.25 / 0.2) + 1  # the least
+    rule.record(0.3, work=64)  # the 0.5 s leaves the window of 4
+    assert rule.expected_s(64) == pytest.approx(float(np.quantile(
+        [0.6 * 64 / 72] * 3 + [0.3], 0.9)))
+    assert rule.lead(lockstep=True, horizon=64) == 0  # a decision costs no robot time
+    rule.record(20.0, work=64)  # longer than a whole plan: decide as soon as a plan starts
+    assert rule.lead(lockstep=False, horizon=64) == 32
+    fixed = Overlap(OverlapConfig(), dt=0.2, fixed=6)
+    fixed.record(5.0)
+    assert fixed.lead(lockstep=False) == fixed.lead(lockstep=True) == 6
+
+
+@pytest.mark.parametrize("lockstep", [False, True], ids=["realtime", "lockstep"])
+def test_the_next_decision_starts_early_enough_and_imagines_the_rest_of_the_plan(net, lockstep):
+    """With decisions of ~0.4 s on a running clock, the next decision starts L steps before the
+    running plan ends, L * dt covering the decision time seen; its EFE prefix is exactly the plan's
+    remaining L steps, and its plan is sent to follow the running one. The queued plan is not
+    taken for lost while the running one plays on. In lockstep L = 0: the old exact behaviour."""
+    a, b, stand, plans = net
+    stand.start_policy()
+    stand.start_worldmodel(delay=0.4)
+    sel = Selector(a, SelectorConfig()).start()
+    try:
+        time.sleep(0.3)
+        b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
+        _obs(b, 0, lockstep=lockstep)
+        _wait(lambda: len(plans) == 1)
+        first = plans[0]
+        assert first.after == "" and stand.efe_requests[0].prefix is None
+        took, work = sel.overlap.times[-1]
+        assert took >= 0.4 and work == T_F
+        lead = sel.lead(lockstep)
+        if lockstep:
+            assert lead == 0
+        else:  # with its prefix the next decision imagines T_F + lead steps
+            assert lead == math.ceil(took * (T_F + lead) / T_F * 1.25 / 0.2) + 1
+            assert lead * 0.2 >= took * (T_F + lead) / T_F
+        for k in (1, 2, 3):  # the plan reaches the robot 3 steps after its decision began
+            _obs(b, k, lockstep=lockstep)
+        start, end = 3, 3 + 32
+        for k in range(start + 1, end - lead):
+            _obs(b, k, plan_id=first.plan_id, lockstep=lockstep)
+        time.sleep(0.5)
+        assert len(stand.efe_requests) == 1  # one step too many left: not due yet
+        t_due = time.monotonic()
+        _obs(b, end - lead, plan_id=first.plan_id, lockstep=lockstep)
+        _wait(lambda: len(plans) == 2)
+        t_plan = time.monotonic()
+        req = stand.efe_requests[1]
+        assert req.min_belief_step == end - lead
+        if lockstep:
+            assert req.prefix is None and plans[1].after == ""
+            return
+        # the prefix is the rest of the running plan: a_{end-L} ... a_{end-1}
+        assert req.prefix.shape == (lead, 2)
+        assert np.array_equal(req.prefix, first.actions[32 - lead:])
+        assert plans[1].after == first.plan_id
+        assert t_plan - t_due < lead * 0.2  # sent before the running plan's steps ran out
+        assert _report(b).timings_ms["ahead"] == pytest.approx(lead * 200)
+        # the running plan plays on (slower than start_s in all): the queued plan is not lost
+        for k in range(end - lead + 1, end + 1):
+            _obs(b, k, plan_id=first.plan_id, lockstep=lockstep)
+            time.sleep(2.5 / lead)
+        assert len(plans) == 2 and _report(b).status == "ok"
+        # it starts where the running plan ended; the next decision counts from there
+        _obs(b, end + 1, plan_id=plans[1].plan_id, lockstep=lockstep)
+        _wait(lambda: sel.outstanding.start == end)
+        assert sel.outstanding.ends() == end + 32
+    finally:
+        sel.close()
+
+
+def test_a_queued_plan_whose_running_plan_was_dropped_is_planned_again_at_once(net):
+    """The bridge drops its queue with the plan it drops (the dead-man): the selector does not
+    wait ``start_s`` for a queued plan that can no longer start."""
+    a, b, stand, plans = net
+    sel = _started(a, b, stand)
+    try:
+        _wait(lambda: len(plans) == 1)
+        first = plans[0]
+        lead = sel.lead(lockstep=False)
+        for k in range(1, 33 - lead):  # the plan starts at once, at step 0
+            _obs(b, k, plan_id=first.plan_id, lockstep=False)
+        _wait(lambda: len(plans) == 2)
+        assert plans[1].after == first.plan_id
+        t_cut = time.monotonic()
+        _obs(b, 33 - lead, lockstep=False)  # no plan step ran: the bridge dropped both
+        _wait(lambda: len(plans) == 3)
+        assert time.monotonic() - t_cut < sel.cfg.start_s
+        assert plans[2].after == "" and stand.efe_requests[2].prefix is None
+    finally:
+        sel.close()

@@ -5,6 +5,11 @@ once per model step; answers ``bridge/state`` and, in sim, ``bridge/reset``; hol
 ``alive/bridge/<backend>``; watches ``alive/**`` and drops the plan when the selector, the policy
 or the world model vanishes.
 
+Plans are played by id; each observation carries the id of the plan whose step ended with it
+('' while the robot stood idle) and whether the clock is lockstep. A plan whose ``after`` names the
+plan playing (the selector planned it while that one ran) is queued and starts where that plan
+ends; any other plan replaces the one playing at once (``player.py``).
+
 Safety (DESIGN §4): the command sent is always "the plan step due now, else zero". Anything that
 goes wrong upstream (plan ends, malformed plan, a producer gone, new episode) makes no step due, so
 the next control tick (≤ 1/control_hz s, default 50 ms) commands zero — well inside 0.5 s. The
@@ -80,7 +85,9 @@ class Bridge:
         robot = robot_session or session
         self.backend = backend
         self.cfg = cfg
-        self.player = PlanPlayer(cfg.lease_s)
+        # lockstep: the bridge's clock stands still while no plan runs (sim evaluation)
+        self.lockstep = isinstance(backend, SteppedBackend) and cfg.lockstep
+        self.player = PlanPlayer(cfg.lease_s, lockstep=self.lockstep)
         self.stop = threading.Event()
         self.episode = 0
         self.fresh = True  # no episode told since start: adopt the selector's (recovery)
@@ -170,9 +177,10 @@ class Bridge:
                         plan.episode, self.episode)
             return
         start = time.monotonic()
-        self.player.load(plan.plan_id, plan.actions, plan.dt, start)
+        queued = self.player.load(plan.plan_id, plan.actions, plan.dt, start, plan.after)
         self._plan_event.set()
-        log.debug("plan %s: %d steps", plan.plan_id, len(plan.actions))
+        log.debug("plan %s: %d steps%s", plan.plan_id, len(plan.actions),
+                  f", queued after {plan.after}" if queued else "")
 
     def _on_episode(self, sample: zenoh.Sample) -> None:
         try:
@@ -279,8 +287,11 @@ class Bridge:
 
     # ------------------------------------------------------------------ outputs
 
-    def _publish(self, frame: Frame, action: tuple[float, float]) -> protocol.Observation:
-        """Publish one observation; ``action`` is what was executed during the step ending here."""
+    def _publish(self, frame: Frame, action: tuple[float, float],
+                 plan_id: str = "") -> protocol.Observation:
+        """Publish one observation; ``action`` is what was executed during the step ending here,
+        ``plan_id`` the plan it was a step of ('' when none was: the robot stood idle). The
+        selector dates a plan's start from the first observation carrying its id."""
         self.last_frame = frame
         if frame.pose is not None:
             if self.step == 0:
@@ -290,16 +301,16 @@ class Bridge:
             robot=self.cfg.robot, episode=self.episode, step=self.step, stamp=frame.stamp,
             image=protocol.Image.from_array(frame.image, self.cfg.encoding, self.cfg.jpeg_quality),
             odom=protocol.Pose2D(x=frame.odom[0], y=frame.odom[1], yaw=frame.odom[2]),
-            action=action, collision=frame.collision, plan_id=self.player.plan_id)
+            action=action, collision=frame.collision, plan_id=plan_id, lockstep=self.lockstep)
         self.pub_obs.put(obs.encode())
         return obs
 
-    def _advance(self, cmd: tuple[float, float], dt: float) -> None:
+    def _advance(self, cmd: tuple[float, float], dt: float, plan_id: str) -> None:
         with self._sim_lock:
             self.last_cmd = cmd
             frame = self.backend.step(cmd[0], cmd[1], dt)
             self.step += 1
-            self._publish(frame, cmd)
+            self._publish(frame, cmd, plan_id)
 
     # ------------------------------------------------------------------ loops
 
@@ -334,10 +345,11 @@ class Bridge:
                     self.stop.wait(0.01)  # the dead-man: time frozen, robot at zero
                     continue
                 due = self.player.step_at(k)
-                if due is None:
-                    self.player.abort()
+                if due is None:  # past its end: the plan queued after it goes on at once
+                    if self.player.finish(current):
+                        continue
                     break
-                self._advance(due[1], self.cfg.dt)
+                self._advance(due[1], self.cfg.dt, due[0])
                 k += 1
             self.last_cmd = (0.0, 0.0)
 
@@ -346,7 +358,7 @@ class Bridge:
         next_t = time.monotonic()
         while not self.stop.is_set():
             due = self.player.due(time.monotonic())
-            self._advance(due[2] if due else (0.0, 0.0), self.cfg.dt)
+            self._advance(due[2] if due else (0.0, 0.0), self.cfg.dt, due[0] if due else "")
             next_t += self.cfg.dt
             self.stop.wait(max(0.0, next_t - time.monotonic()))
 
@@ -370,14 +382,14 @@ class Bridge:
     def _obs_loop(self) -> None:
         """One observation per model step, carrying the command that was executed during it."""
         next_t = time.monotonic()
-        executed = (0.0, 0.0)
+        executed, pid = (0.0, 0.0), ""
         while not self.stop.is_set():
             frame = self.backend.frame()
             if frame is not None:
-                self._publish(frame, executed)
+                self._publish(frame, executed, pid)
                 self.step += 1
             due = self.player.due(time.monotonic())
-            executed = due[2] if due else (0.0, 0.0)
+            executed, pid = (due[2], due[0]) if due else ((0.0, 0.0), "")
             next_t += self.cfg.dt
             self.stop.wait(max(0.0, next_t - time.monotonic()))
 

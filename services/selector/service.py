@@ -5,10 +5,14 @@ EFE terms (``worldmodel/efe``), combine them into G with the precision schedule 
 publish the first T_a steps of argmin G as a plan, and increment n. Everything a person needs to
 see why is answered on ``selector/plan``.
 
-A decision is due when no plan is outstanding: the last plan's T_a steps have come back as
-observations (or, with ``--overlap K``, when K steps of it remain, so planning overlaps execution
-on a real robot). When a service it needs has no liveliness token, or times out, it publishes no
-plan, says why in the report, and tries again by itself.
+A decision is due when the running plan has no more steps left than a decision takes
+(``overlap.py``: from the decision times seen, on a clock that runs; with ``--overlap K``, K
+steps), so the robot drives on while the next plan is made. In lockstep the clock stands still
+while no plan runs and a decision is due when the plan's T_a steps have come back as
+observations. A decision made while a plan runs is scored from where that plan will leave the
+robot (its rest is the EFE request's ``prefix``) and played from where it ends (``Plan.after``:
+the bridge queues it behind the running plan). When a service it needs has no liveliness token,
+or times out, it publishes no plan, says why in the report, and tries again by itself.
 
 Plan bookkeeping counts from when a plan starts executing: the bridge stamps every observation with
 the id of the plan it is playing, and the first one carrying a new plan's id fixes its start step
@@ -36,6 +40,7 @@ from pydantic import BaseModel, Field
 from aifnav import presets, protocol, transport
 from aifnav.episodes import EpisodeGate
 from aifnav.models import efe
+from services.selector.overlap import Overlap, OverlapConfig
 
 log = logging.getLogger("aifnav.selector")
 
@@ -48,7 +53,9 @@ class SelectorConfig(BaseModel):
     M: int = 5
     N: int = 5
     dt: float = presets.DT
-    overlap: int = Field(default=0, ge=0)  # start planning when this many plan steps remain
+    # start planning when this many plan steps remain; None: adaptive (overlap.py), by ``lead``
+    overlap: int | None = Field(default=None, ge=0)
+    lead: OverlapConfig = Field(default_factory=OverlapConfig)
     propose_timeout: float = 20.0
     efe_timeout: float = 60.0
     stall_s: float = 5.0  # an outstanding plan with no new observation this long is lost
@@ -61,13 +68,19 @@ class SelectorConfig(BaseModel):
 @dataclass
 class Outstanding:
     """A plan sent to the bridge; ``start`` is the step its first action began at (None: not
-    seen executing yet), ``done`` set once an observation says it ended or was dropped."""
+    seen executing yet), ``done`` set (at monotonic ``done_at``) once an observation says it
+    ended or was dropped (``cut``: before its last step); ``behind``: the running plan it was
+    sent to follow (``Plan.after``)."""
 
     plan_id: str
     length: int
     sent_at: float
+    actions: np.ndarray | None = None  # (length, 2): what the bridge plays
+    behind: Outstanding | None = None
     start: int | None = None
     done: bool = False
+    done_at: float = 0.0
+    cut: bool = False
 
     def ends(self) -> int | None:
         return None if self.start is None else self.start + self.length
@@ -77,9 +90,20 @@ class Outstanding:
             if self.start is None:
                 self.start = obs.step - 1  # obs t carries the action of step t-1 → t
             if obs.step >= self.start + self.length:
-                self.done = True
+                self._end()
         elif self.start is not None:
-            self.done = True  # it was playing and is not any more: ended or aborted
+            self._end(cut=True)  # it was playing and is not any more before its end: aborted
+
+    def _end(self, cut: bool = False) -> None:
+        if not self.done:
+            self.done, self.done_at, self.cut = True, time.monotonic(), cut
+
+    def rest(self, step: int) -> np.ndarray | None:
+        """The actions still to run after observation ``step`` (a_step …), None if none."""
+        end = self.ends()
+        if self.done or end is None or self.actions is None or step >= end:
+            return None
+        return self.actions[max(0, self.length - (end - step)):]
 
 
 # services whose liveliness the selector needs to plan (and to vouch for its plans)
@@ -101,7 +125,9 @@ class Selector:
         self.episode = 0
         self.gate = EpisodeGate(0)
         self.n = 0
-        self.outstanding: Outstanding | None = None
+        self.outstanding: Outstanding | None = None  # the last plan sent
+        self.overlap = Overlap(cfg.lead, cfg.dt, cfg.overlap, cap=cfg.t_a)
+        self.horizon = presets.T_F  # the candidates' T_F, as the last proposal had it
         self.alive = protocol.Presence(NEEDED)
         self.heartbeat_seq = 0
         self._goal_asked = 0.0
@@ -167,6 +193,8 @@ class Selector:
             self.last_obs_time = time.monotonic()
             if self.outstanding is not None:
                 self.outstanding.on_obs(obs)
+                if self.outstanding.behind is not None:
+                    self.outstanding.behind.on_obs(obs)
         self.wake.set()
 
     def _on_goal(self, sample: zenoh.Sample) -> None:
@@ -262,13 +290,25 @@ class Selector:
                 return True
             end = out.ends()
             now = time.monotonic()
-            if end is None:  # sent, not seen executing yet
-                if now - out.sent_at > self.cfg.start_s:
-                    log.warning("plan %s lost (not started %.1f s after it was sent): planning "
-                                "again", out.plan_id, now - out.sent_at)
+            behind = out.behind
+            queued = end is None and behind is not None and not behind.done
+            if end is None and behind is not None and behind.cut and \
+                    out.sent_at < behind.done_at:
+                # the bridge dropped the plan it was queued behind (the dead-man, a producer
+                # gone), and the queue with it: this one will never start (one sent after the
+                # drop starts when it arrives, as nothing plays)
+                log.warning("plan %s lost (the plan it followed was dropped): planning again",
+                            out.plan_id)
+                return True
+            if end is None and not queued:  # sent (or its turn came), not seen executing yet
+                waited = now - max(out.sent_at, behind.done_at if behind is not None else 0.0)
+                if waited > self.cfg.start_s:
+                    log.warning("plan %s lost (not started %.1f s after it was due): planning "
+                                "again", out.plan_id, waited)
                     return True
                 return False
-            if self.obs[-1].step >= end - self.cfg.overlap:
+            last = self.obs[-1]
+            if end is not None and last.step >= end - self.lead(last.lockstep):
                 return True
             stalled = now - max(self.last_obs_time, out.sent_at)
             if stalled > self.cfg.stall_s:
@@ -276,6 +316,10 @@ class Selector:
                             out.plan_id, stalled)
                 return True
             return False
+
+    def lead(self, lockstep: bool) -> int:
+        """Steps of the running plan left when the next decision is due (``overlap.py``)."""
+        return self.overlap.lead(lockstep, self.horizon)
 
     def _missing(self) -> str:
         with self.lock:
@@ -351,12 +395,20 @@ class Selector:
         with self.lock:
             obs = list(self.obs)
             episode, n = self.episode, self.n
+            running = self.outstanding
         prev, cur = (obs[0], obs[1]) if len(obs) == 2 else (obs[0], obs[0])
+        # Planning ahead: the rest of the running plan is executed before the new plan starts, so
+        # the world model imagines it first (not scored) and the bridge queues the new plan behind
+        # it. The proposal stays conditioned on the latest frames: the policy has no way to be
+        # told actions still to come, and its candidates are scored from where they will start.
+        rest = None if running is None else running.rest(cur.step)
+        after = running.plan_id if rest is not None else ""
         past = np.asarray([prev.action, cur.action], np.float32)  # (2, 2) a_{t-2}, a_{t-1}
         if len(obs) == 1:
             past[0] = 0.0
         seed = None if self.cfg.seed is None else self.cfg.seed + 1000 * episode + n
         t0 = time.perf_counter()
+        started = time.monotonic()
         # 1. Propose: candidate sequences a_{t-1:t+T_F} from the policy.
         proposal = transport.request(
             self.session, protocol.key_propose(self.cfg.robot),
@@ -365,11 +417,12 @@ class Selector:
             protocol.ProposeReply, self.cfg.propose_timeout)
         t1 = time.perf_counter()
         futures = proposal.candidates[:, 2:, :]  # (n, T_F, 2)
-        # 2. Imagine: EFE terms of each candidate from the current belief.
+        # 2. Imagine: EFE terms of each candidate from the current belief, rolled forward over
+        #    the rest of the running plan (the prefix a_t … of the steps left after o_t).
         terms = transport.request(
             self.session, protocol.key_efe(self.cfg.robot),
             protocol.EfeRequest(candidates=futures, M=self.cfg.M, N=self.cfg.N, seed=seed,
-                                min_belief_step=cur.step, episode=episode),
+                                min_belief_step=cur.step, episode=episode, prefix=rest),
             protocol.EfeReply, self.cfg.efe_timeout)
         t2 = time.perf_counter()
         # 3. Select: G = -epistemic + precision(n) * extrinsic, argmin.
@@ -377,15 +430,21 @@ class Selector:
         chosen = efe.select(G)
         actions = futures[chosen, : self.cfg.t_a]
         plan = protocol.Plan(plan_id=uuid.uuid4().hex[:12], episode=episode, actions=actions,
-                             dt=self.cfg.dt, stamp=time.time())
+                             dt=self.cfg.dt, stamp=time.time(), after=after)
         with self.lock:
             if self.episode != episode:  # an episode reset arrived mid-decision
                 raise protocol.ProtocolError("episode changed during the decision; discarded")
             if not self.obs or not self.alive["bridge"]:  # the bridge went while we decided
                 raise protocol.ProtocolError("bridge gone during the decision; discarded")
             self.pub_plan.put(plan.encode())
-            self.outstanding = Outstanding(plan.plan_id, len(actions), time.monotonic())
+            if running is not None:
+                running.behind = None  # one plan back is all the books need
+            self.outstanding = Outstanding(plan.plan_id, len(actions), time.monotonic(),
+                                           actions, running if after else None)
             self.n = n + 1
+            self.overlap.record(time.monotonic() - started,
+                                futures.shape[1] + (0 if rest is None else len(rest)))
+            self.horizon = futures.shape[1]
         t3 = time.perf_counter()
         self._set_report(
             status="ok", reason="", step=cur.step, precision=float(efe.precision(n)), plan=plan,
@@ -394,12 +453,15 @@ class Selector:
             world_model=terms.world_model,
             timings_ms={"propose": (t1 - t0) * 1e3, "efe": (t2 - t1) * 1e3,
                         "select": (t3 - t2) * 1e3, "total": (t3 - t0) * 1e3,
+                        # how long before the running plan's end this decision began
+                        "ahead": (0 if rest is None else len(rest)) * self.cfg.dt * 1e3,
                         "policy_infer": proposal.infer_ms, "efe_infer": terms.infer_ms})
         with self.lock:
             self.report = self.report.model_copy(update={"n": n})
             self.history.append(self.report)
-        log.info("decision n=%d step=%d chose %d G=%s (%.0f ms)", n, cur.step, chosen,
-                 np.round(G, 3).tolist(), (t3 - t0) * 1e3)
+        log.info("decision n=%d step=%d chose %d G=%s (%.0f ms, %d steps ahead, next lead %d)",
+                 n, cur.step, chosen, np.round(G, 3).tolist(), (t3 - t0) * 1e3,
+                 0 if rest is None else len(rest), self.lead(cur.lockstep))
         return self.report
 
 
@@ -410,8 +472,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--M", type=int, default=None, help="higher-level samples per step")
     parser.add_argument("--N", type=int, default=None, help="lower-level samples per M")
     parser.add_argument("--candidates", type=int, default=presets.NUM_CANDIDATES)
-    parser.add_argument("--overlap", type=int, default=0,
-                        help="plan the next sequence when this many plan steps remain")
+    parser.add_argument("--overlap", type=int, default=None, metavar="K",
+                        help="plan the next sequence when K plan steps remain (default: "
+                             "adaptive, as many as the recent decisions took; 0 in lockstep)")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--efe-timeout", type=float, default=60.0)
     parser.add_argument("--propose-timeout", type=float, default=20.0,
