@@ -64,6 +64,13 @@ def _reset(session, pose, episode):
                              10.0)
 
 
+def _until(pred, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
 @pytest.fixture
 def bridged(zenoh_pair):
     """A lockstep sim bridge on one peer; ``start(kind, engine)`` a bound on the same peer."""
@@ -137,6 +144,7 @@ def test_render_terms_are_rank_rendered_terms_from_the_true_pose(bridged):
     goal = _goal(GOAL)
     b.put(protocol.key_goal(), goal.encode())
     _reset(b, FREE, episode=4)
+    _until(lambda: svc.gate.current == 4 and svc.step == 0)  # else it answers from the prior
     cand = np.stack([_commands((8, 0.3, 0.0)), _commands((8, 0.0, 1.0)),
                      _commands((8, 0.2, -0.5))])
     rep = _efe(b, cand, seed=5, min_belief_step=0, episode=4)
