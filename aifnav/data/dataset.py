@@ -44,6 +44,20 @@ def resize(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(rgb, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
 
+def publish(tmp: Path, out: Path) -> Path:
+    """Rename the complete dataset ``tmp`` into place at ``out``; an existing dataset there is
+    replaced only by the complete new one (never left half-written)."""
+    if out.exists():
+        old = out.with_name(f".{out.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(out, old)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+    return out
+
+
 class DatasetWriter:
     """Append episodes frame by frame; ``close()`` publishes the dataset atomically."""
 
@@ -113,15 +127,7 @@ class DatasetWriter:
             "has_pose_gt": self.has_pose_gt, "dt": 0.2, **self.meta,
         }
         (self.tmp / "meta.json").write_text(json.dumps(meta, indent=1))
-        if self.out.exists():
-            old = self.out.with_name(f".{self.out.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(self.out, old)
-            os.replace(self.tmp, self.out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(self.tmp, self.out)
-        return self.out
+        return publish(self.tmp, self.out)
 
     def abort(self) -> None:
         for fh in self._frames.values():

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aifnav.data.dataset import FORMAT, VERSION, Dataset, frames_name
+from aifnav.data.dataset import FORMAT, VERSION, Dataset, frames_name, publish
 
 log = logging.getLogger(__name__)
 
@@ -99,14 +99,7 @@ def write_strided(source: str | Path, k: int, out: str | Path) -> Path:
                 "stride": {"source": str(source), "k": int(k),
                            "source_dt": float(ds.meta.get("dt", 0.2))}}
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
-        if out.exists():
-            old = out.with_name(f".{out.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        publish(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -32,7 +32,7 @@ from aifnav import presets
 from aifnav.data.dataset import Dataset
 from aifnav.data.motion import achieved_actions
 from aifnav.data.windows import WORLD_MODEL_WINDOWS, Windowing, WindowView, split_episodes
-from aifnav.models.checkpoint import load_feature
+from aifnav.models.checkpoint import load_feature, load_world_model
 from aifnav.models.worldmodel.config import (
     WorldModelConfig,
     WorldModelTrainConfig,
@@ -150,8 +150,6 @@ def bump_batch(collision, spans):
 def init_from(model, path) -> None:
     """Start from another checkpoint's weights: every tensor they share must match; tensors only
     this model has (a head an option adds) keep their fresh initialisation."""
-    from aifnav.models.checkpoint import load_world_model
-
     src = load_world_model(path).state_dict()
     own = model.state_dict()
     bad = [k for k, v in src.items() if k not in own or own[k].shape != v.shape]
