@@ -61,6 +61,9 @@ METHODS: dict[str, StackSpec] = {
     "oracle": StackSpec(bound="oracle"),
     "render": StackSpec(bound="render"),
     "render-extrinsic": StackSpec(bound="render", mode="only-extrinsic"),
+    "render-bump": StackSpec(bound="render", extra={"worldmodel": ["--bump"]}),
+    "render-extrinsic-bump": StackSpec(bound="render", mode="only-extrinsic",
+                                       extra={"worldmodel": ["--bump"]}),
 }
 
 

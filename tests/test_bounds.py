@@ -114,8 +114,8 @@ def test_oracle_collisions_cost_and_a_prefix_is_driven_first():
     cand = np.stack([TOWARD, INTO_WALL])
     d_prefix = Decision(cand, _commands((4, 0.3, 0.0)), pose=WALL, goal=GOAL)
     d_after = Decision(cand, np.zeros((0, 2)), pose=tuple(ahead), goal=GOAL)
-    _, with_prefix = bound.score(d_prefix)
-    _, after = bound.score(d_after)
+    with_prefix = bound.score(d_prefix).extrinsic
+    after = bound.score(d_after).extrinsic
     assert with_prefix.shape == (2, 32) and np.allclose(with_prefix, after, atol=1e-5)
     free = OracleBound(collision_m=0.0).score(d_after)[1]
     assert (after[1] - free[1] >= 0).all() and after[1, -1] - free[1, -1] >= 1.0  # one bump
@@ -159,6 +159,29 @@ def test_render_terms_are_rank_rendered_terms_from_the_true_pose(bridged):
     assert np.allclose(rep.extrinsic, ext.numpy(), atol=1e-5)
     assert np.allclose(rep.epistemic, epi.numpy(), atol=1e-5)
     assert (rep.epistemic >= 0).all() and np.ptp(rep.extrinsic.mean(1)) > 0
+
+
+def test_render_bump_is_the_expected_surprise_of_the_true_bumper_state():
+    engine = tiny_engine()
+    goal_f = engine.feature(_goal(GOAL).image.to_array())
+    bound = build_bound("render", engine, bump=True)
+    spin = _commands((32, 0.0, 1.0))  # turning in place touches nothing
+    d = Decision(np.stack([INTO_WALL, spin]), np.zeros((0, 2)), pose=WALL,
+                 belief=engine.initial(), goal_feature=goal_f)
+    terms = bound.score(d)
+    with Room() as room:
+        pressed = rollout(room, WALL, INTO_WALL).blocked
+    assert terms.bump.shape == (2, 32) and pressed.any() and not pressed[0]
+    # −log ε on every step the bumper is pressed, −log(1 − ε) on every other
+    hit, miss = -math.log(0.01), -math.log1p(-0.01)
+    assert np.allclose(terms.bump[0], np.where(pressed, hit, miss), atol=1e-5)
+    assert np.allclose(terms.bump[1], miss, atol=1e-6)
+    assert efe.select(efe.combine(terms.epistemic, 0 * terms.extrinsic, 5, "only-extrinsic",
+                                  terms.bump)) == 1
+    assert build_bound("render", engine).score(d).bump is None
+    with pytest.raises(ValueError, match="only the render bound"):
+        build_bound("oracle", bump=True)
+    bound.close()
 
 
 def test_bounds_refuse_without_the_goal_truth(bridged):

@@ -20,18 +20,24 @@ two (n, T_F) arrays — so the selector combines and picks with them unchanged
   the paper's terms on those frames (``eval.truth.rendered_terms``, as ``eval rank`` computes
   them): extrinsic MSE(f(o_τ), f(o_g)) with the feature encoder, epistemic KL[q ‖ p] while the
   world model filters the rendered frames from its belief at the decision. The selector combines
-  them with the paper's precision schedule.
+  them with the paper's precision schedule. With ``bump``, also the bump modality's term on the
+  true bumper state along each path: its expected surprise under the preference p(bump | C)
+  (``models.worldmodel.bump``) with p = 1 on a step the bumper is pressed, else 0 — perfect
+  imagination of the second modality, what a world model's bump head would answer at best.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from aifnav.eval.truth import rendered_terms, rollout
+from aifnav.models.worldmodel.bump import expected_surprise
+from aifnav.models.worldmodel.config import WorldModelConfig
 from aifnav.sim import patterns
 from aifnav.sim.geodesic import GoalDistance
 from aifnav.sim.robot import Pose
@@ -49,6 +55,14 @@ class Decision:
     room: str = "main"  # the room variant the robot drives in (oracle, render)
     belief: object = None  # render: the world model's belief at the same step
     goal_feature: torch.Tensor | None = None  # render: f(o_g)
+
+
+class Terms(NamedTuple):
+    """What a bound answers, like the world model: per-step terms (n, T_F) of each candidate."""
+
+    epistemic: np.ndarray
+    extrinsic: np.ndarray
+    bump: np.ndarray | None = None
 
 
 def _actions(d: Decision) -> np.ndarray:
@@ -98,11 +112,11 @@ class RandomBound:
     def __init__(self, seed: int = 0) -> None:
         self.seed = seed
 
-    def score(self, d: Decision) -> tuple[np.ndarray, np.ndarray]:
+    def score(self, d: Decision) -> Terms:
         n, t = np.asarray(d.candidates).shape[:2]
         rng = np.random.default_rng(None if d.seed is None else [self.seed, d.seed % 2**63])
         ext = np.repeat(rng.random(n)[:, None], t, axis=1).astype(np.float32)
-        return np.zeros((n, t), np.float32), ext
+        return Terms(np.zeros((n, t), np.float32), ext)
 
 
 class OracleBound:
@@ -131,7 +145,7 @@ class OracleBound:
         d = np.asarray([dist(tuple(p)) for p in poses]) + self.collision_m * np.cumsum(onsets)
         return np.where(reached, 0.0, d)
 
-    def score(self, d: Decision) -> tuple[np.ndarray, np.ndarray]:
+    def score(self, d: Decision) -> Terms:
         if d.pose is None or d.goal is None:
             raise ValueError("the oracle needs the robot's and the goal's true poses")
         room, dist = self.rooms(d.room), self.distance(d.room, d.goal)
@@ -139,7 +153,7 @@ class OracleBound:
         ext = np.stack([self.cost(r.poses, r.onsets, d.goal, dist)
                         for r in (rollout(room, start, a) for a in _actions(d))])
         n, t = np.asarray(d.candidates).shape[:2]
-        return np.zeros((n, t), np.float32), ext[:, p:].astype(np.float32)
+        return Terms(np.zeros((n, t), np.float32), ext[:, p:].astype(np.float32))
 
     def close(self) -> None:
         self.rooms.close()
@@ -150,25 +164,33 @@ class RenderBound:
     needs_truth = True
     needs_belief = True
 
-    def __init__(self, engine) -> None:
-        """``engine``: the world model and f (``models.worldmodel.engine.Engine``)."""
+    def __init__(self, engine, bump: bool = False,
+                 bump_preference: float = WorldModelConfig().bump_preference) -> None:
+        """``engine``: the world model and f (``models.worldmodel.engine.Engine``); ``bump``:
+        answer the bump modality's term on the true bumper state too."""
         if engine.stride != 1:
             raise ValueError(f"the render bound filters every rendered frame: it needs a world "
                              f"model of step_stride 1, got {engine.stride}")
         self.engine = engine
+        self.bump, self.bump_preference = bump, bump_preference
         self.rooms = Rooms()
 
-    def score(self, d: Decision) -> tuple[np.ndarray, np.ndarray]:
+    def score(self, d: Decision) -> Terms:
         if d.pose is None or d.belief is None or d.goal_feature is None:
             raise ValueError("the render bound needs the true pose, the belief and f(o_g)")
         room, p = self.rooms(d.room), len(d.prefix)
         start, acts = place(room, d.pose), _actions(d)
-        frames = np.stack([rollout(room, start, a, self.engine.hw).frames for a in acts])
+        paths = [rollout(room, start, a, self.engine.hw) for a in acts]
+        frames = np.stack([r.frames for r in paths])
         with torch.inference_mode():
             epi, ext = rendered_terms(self.engine.model, self.engine.feature_net, d.belief, acts,
                                       frames, d.goal_feature, 0 if d.seed is None else d.seed)
-        return (epi[:, p:].cpu().numpy().astype(np.float32),
-                ext[:, p:].cpu().numpy().astype(np.float32))
+        bump = None
+        if self.bump:
+            pressed = np.stack([r.blocked for r in paths])[:, p:].astype(np.float64)
+            bump = expected_surprise(pressed, self.bump_preference).astype(np.float32)
+        return Terms(epi[:, p:].cpu().numpy().astype(np.float32),
+                     ext[:, p:].cpu().numpy().astype(np.float32), bump)
 
     def close(self) -> None:
         self.rooms.close()
@@ -177,11 +199,13 @@ class RenderBound:
 BOUNDS = {"random": RandomBound, "oracle": OracleBound, "render": RenderBound}
 
 
-def build_bound(kind: str, engine=None, seed: int = 0):
+def build_bound(kind: str, engine=None, seed: int = 0, bump: bool = False):
     if kind not in BOUNDS:
         raise ValueError(f"kind must be one of {tuple(BOUNDS)}, got {kind!r}")
+    if bump and kind != "render":
+        raise ValueError(f"bump: only the render bound answers a bump term, got kind {kind!r}")
     if kind == "render":
         if engine is None:
             raise ValueError("kind 'render' needs a world model engine")
-        return RenderBound(engine)
+        return RenderBound(engine, bump)
     return RandomBound(seed) if kind == "random" else OracleBound()

@@ -49,11 +49,15 @@ from services.client.service import open_client
 log = logging.getLogger("aifnav.eval.nav")
 
 METHODS = ("ours", "only-extrinsic", "only-epistemic", "rssm", "gsp", "cem",
-           "random", "oracle", "render", "render-extrinsic")
+           "random", "oracle", "render", "render-extrinsic", "render-bump",
+           "render-extrinsic-bump")
 # the bounds, as every table labels them (never methods: they read the sim's truth)
 BOUNDS = {"random": "bound: random pick among the candidates",
           "render": "bound: paper's EFE on rendered frames (perfect imagination)",
           "render-extrinsic": "bound: the extrinsic term alone on rendered frames",
+          "render-bump": "bound: paper's EFE + the true bump term on rendered frames",
+          "render-extrinsic-bump": "bound: the extrinsic term + the true bump term on rendered "
+                                   "frames",
           "oracle": "bound: ground-truth shortest-path scoring"}
 SETTINGS = ("main", "random", "unseen")
 

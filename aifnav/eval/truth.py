@@ -11,7 +11,6 @@ import numpy as np
 import torch
 
 from aifnav.data.dataset import resize
-from aifnav.models.worldmodel.feature import feature_mse
 from aifnav.models.worldmodel.stride import chunk_actions, stride_of
 from aifnav.sim.robot import Pose
 
@@ -22,6 +21,8 @@ class Rollout:
 
     poses: np.ndarray  # (T, 3) true pose after each step
     onsets: np.ndarray  # (T,) contact onsets in each step (0 or 1)
+    blocked: np.ndarray  # (T,) the bumper was pressed during the step (0 or 1), as the data's
+                         # blocked.u1 records it (the bump modality)
     frames: np.ndarray | None  # (T, h, w, 3) uint8 rendered after each step; None: not asked
 
 
@@ -29,13 +30,15 @@ def rollout(room, pose: Pose, actions: np.ndarray, hw: tuple[int, int] | None = 
     """Reset ``room`` to ``pose`` and drive ``actions`` (T, 2); with ``hw``, render after every
     step and shrink as the dataset was (``dataset.resize``)."""
     room.reset(pose)
-    poses, onsets, frames = [], [], []
+    poses, onsets, blocked, frames = [], [], [], []
     for v, w in np.asarray(actions, np.float64).reshape(-1, 2):
         onsets.append(room.step(float(v), float(w)))
+        blocked.append(room.last_blocked)
         poses.append(room.pose)
         if hw is not None:
             frames.append(resize(room.render(), hw))
     return Rollout(np.asarray(poses, np.float64).reshape(-1, 3), np.asarray(onsets, np.int64),
+                   np.asarray(blocked, np.int64),
                    np.stack(frames) if hw is not None and frames else None)
 
 
@@ -63,7 +66,7 @@ def rendered_terms(model, feature, belief, actions: np.ndarray, frames: np.ndarr
     device = goal_f.device
     c, t = np.asarray(actions).shape[:2]
     images = to_tensor(frames).to(device)  # (C, T, 3, H, W)
-    ext = feature_mse(feature(images.flatten(0, 1)), goal_f.view(1, -1)).view(c, t)
+    ext = feature.distance(feature(images.flatten(0, 1)), goal_f.view(1, -1)).view(c, t)
     gen = torch.Generator(device=device).manual_seed(int(seed))
     stride = stride_of(model)
     b = belief.repeat(c)

@@ -1,4 +1,5 @@
-"""``aifnav train feature``: train f so that MSE(f(a), f(b)) tracks odometric pose distance.
+"""``aifnav train feature``: train f so that MSE(f(a), f(b)) tracks odometric pose distance
+(the paper), or, with ``--set objective=reach``, so that ‖f(a) − f(b)‖ is a temporal distance.
 
 Pairs (a, b) are frames of one training episode at most ``max_gap`` steps apart (gap uniform in
 [1, max_gap]); the target is ``feature.odom_distance`` of their odometry (never pose_gt: a real
@@ -6,6 +7,14 @@ robot has none). Loss: squared error between MSE(f(a), f(b)) and the distance in
 extrinsic term of eq. EFE_sample is on a metre scale. Held out: the last episode; the reported
 metric is the Spearman rank correlation between feature MSE and odometric distance on fixed
 held-out pairs (and, diagnostics only, against the simulator's pose_gt when the dataset has it).
+
+The reach objective (#9 item 5; ``FeatureTrainConfig.objective``) uses no odometry at all. Odometry
+says how far apart two poses are in a straight line, through the table; what a goal preference
+needs is how far the robot must *drive*. Frames g steps apart on one recorded trajectory bound that
+from above (the robot just drove it in g steps); nothing bounds it from below, so random pairs are
+pushed apart until the bounds of some chain of recorded paths stop them (the dual of a shortest
+path, as in quasimetric RL, Wang et al. 2023). Frames of the same place in different episodes
+look alike, and f maps them alike: that is what stitches the episodes into one metric of the room.
 """
 
 from __future__ import annotations
@@ -24,11 +33,11 @@ from aifnav.data.windows import split_episodes
 from aifnav.models.worldmodel.config import FeatureConfig, FeatureTrainConfig
 from aifnav.models.worldmodel.feature import FeatureEncoder, feature_mse, odom_distance, spearman
 from aifnav.models.worldmodel.registry import count_parameters
-from aifnav.train.loop import TrainLoop, columns, saved_configs
+from aifnav.train.loop import TrainLoop, columns, parse_overrides, saved_configs
 
 log = logging.getLogger(__name__)
 
-CSV_FIELDS = ["step", "loss", "val_spearman", "seconds"]
+CSV_FIELDS = ["step", "loss", "violation_steps", "far_m", "val_spearman", "seconds"]
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -38,6 +47,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--updates", type=int, default=None, help="override the preset")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="FIELD=VALUE",
+                        help="override a model or trainer config field (JSON value), e.g. "
+                             "--set objective=reach --set distance=l2; repeatable")
 
 
 def sample_pairs(ds, episodes: list[int], n: int, max_gap: int, rng):
@@ -53,8 +66,42 @@ def sample_pairs(ds, episodes: list[int], n: int, max_gap: int, rng):
     return a, b
 
 
+def sample_random_pairs(ds, episodes: list[int], n: int, rng):
+    """(n,) frame indices a, b drawn independently over all frames of ``episodes``."""
+    spans = ds.episodes[episodes]
+    lens = spans[:, 1] - spans[:, 0]
+    starts = np.concatenate([[0], np.cumsum(lens)])
+
+    def draw():
+        k = rng.integers(0, starts[-1], n)
+        ep = np.searchsorted(starts, k, side="right") - 1
+        return spans[ep, 0] + k - starts[ep]
+
+    return draw(), draw()
+
+
+def reach_loss(model, frames, ds, episodes, tcfg, rng):
+    """Path bounds on pairs ≤ ``reach_gap`` apart + push-apart of random pairs; see the module
+    docstring. Returns (loss, logged numbers)."""
+    n = tcfg.batch_size
+    a, b = sample_pairs(ds, episodes, n, tcfg.reach_gap, rng)
+    ra, rb = sample_random_pairs(ds, episodes, n, rng)
+    f = model(_images(frames, np.concatenate([a, b, ra, rb])))
+    near = model.distance(f[:n], f[n:2 * n])
+    far = model.distance(f[2 * n:3 * n], f[3 * n:])
+    bound = torch.from_numpy((np.abs(a - b) * tcfg.reach_m_per_step).astype(np.float32))
+    # both terms in metres, so that one metre of push and of violation weigh alike: a squared
+    # hinge lets a bound give a little (ε ≈ 1 / (2 · weight) m) instead of collapsing the metric
+    violation = torch.relu(near - bound)
+    push = torch.relu(tcfg.reach_cap_m - far)
+    loss = tcfg.reach_weight * violation.pow(2).mean() + push.mean()
+    steps = float(violation.detach().mean()) / tcfg.reach_m_per_step
+    return loss, {"loss": float(loss.detach()), "violation_steps": steps,
+                  "far_m": float(far.detach().mean())}
+
+
 def evaluate(model, frames, ds, a, b, heading: float, batch: int = 256) -> dict:
-    """Spearman of feature MSE vs odometric (and, if present, ground-truth) pose distance."""
+    """Spearman of feature distance vs odometric (and, if present, ground-truth) pose distance."""
     model.eval()
     out = []
     with torch.no_grad():
@@ -62,7 +109,7 @@ def evaluate(model, frames, ds, a, b, heading: float, batch: int = 256) -> dict:
             ia, ib = a[k:k + batch], b[k:k + batch]
             fa = model(_images(frames, ia))
             fb = model(_images(frames, ib))
-            out.append(feature_mse(fa, fb).numpy())
+            out.append(model.distance(fa, fb).numpy())
     model.train()
     mse = np.concatenate(out)
     res = {"spearman_odom": spearman(mse, odom_distance(ds.odom[a], ds.odom[b], heading))}
@@ -91,8 +138,16 @@ def run(args: argparse.Namespace) -> int:
         tcfg = presets.apply_preset(FeatureTrainConfig(), presets.FEATURE_TRAIN_PRESETS,
                                     args.preset)
         preset = args.preset
+    if args.overrides and not resume:
+        model_set, train_set = parse_overrides(args.overrides, FeatureConfig.model_fields,
+                                               FeatureTrainConfig.model_fields)
+        cfg = FeatureConfig.model_validate({**cfg.model_dump(), **model_set})
+        tcfg = FeatureTrainConfig.model_validate({**tcfg.model_dump(), **train_set})
     if args.updates is not None:
         tcfg = tcfg.model_copy(update={"updates": args.updates})
+    if tcfg.objective == "reach" and cfg.distance != "l2":
+        raise ValueError("objective 'reach' needs distance 'l2' (a metric), got "
+                         f"distance={cfg.distance!r}: add --set distance=l2")
     ds = Dataset.open(args.data)
     frames = ds.frames(cfg.image_hw)
     train_eps, val_eps = split_episodes(ds, tcfg.held_out)
@@ -105,8 +160,10 @@ def run(args: argparse.Namespace) -> int:
     meta = {"kind": "feature", "preset": preset, "model": cfg.model_dump(mode="json"),
             "train": tcfg.model_dump(mode="json"), "data": str(args.data),
             "parameters": count_parameters(model)}
+    panels = ["loss", "val_spearman"] + (["violation_steps", "far_m"]
+                                         if tcfg.objective == "reach" else [])
     loop = TrainLoop(out, model, opt, meta, total=tcfg.updates, csv_fields=CSV_FIELDS,
-                     panels=columns(["loss", "val_spearman"]), title=f"feature f ({preset})",
+                     panels=columns(panels), title=f"feature f ({preset})",
                      desc="train feature")
     if resume:
         loop.resume()
@@ -114,6 +171,8 @@ def run(args: argparse.Namespace) -> int:
     def one_update(step: int):
         """The round of update ``step``: pairs drawn by (seed, step), so resuming repeats none."""
         rng = np.random.default_rng([tcfg.seed, step])
+        if tcfg.objective == "reach":
+            return [lambda: reach_loss(model, frames, ds, train_eps, tcfg, rng)]
         a, b = sample_pairs(ds, train_eps, tcfg.batch_size, tcfg.max_gap, rng)
         target = torch.from_numpy(
             odom_distance(ds.odom[a], ds.odom[b], cfg.heading_m_per_rad).astype(np.float32))

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import json
 import logging
 import sys
 import time
@@ -252,3 +253,24 @@ class TrainLoop:
         finally:
             self._seconds, self._t0 = self.seconds, None
             bar.close()
+
+
+def parse_overrides(items: list[str], model_fields, train_fields) -> tuple[dict, dict]:
+    """``["a=1", "b=true"]`` → (model overrides, trainer overrides); values are JSON (or text)."""
+    model, train = {}, {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set must be FIELD=VALUE, got {item!r}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        if key in model_fields:
+            model[key] = value
+        elif key in train_fields:
+            train[key] = value
+        else:
+            raise ValueError(f"--set field must be a world-model or trainer config field, "
+                             f"got {key!r}")
+    return model, train

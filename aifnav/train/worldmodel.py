@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import logging
 from pathlib import Path
 
@@ -39,7 +38,7 @@ from aifnav.models.worldmodel.config import (
     world_model_config,
 )
 from aifnav.models.worldmodel.registry import WORLD_MODELS, build_world_model, count_parameters
-from aifnav.train.loop import TrainLoop, columns, saved_configs
+from aifnav.train.loop import TrainLoop, columns, parse_overrides, saved_configs
 
 log = logging.getLogger(__name__)
 
@@ -69,27 +68,6 @@ def extra_columns(cfg: WorldModelConfig) -> set[str]:
         cols |= {"os_feat"} if cfg.feature_head else set()
         cols |= {"os_bump"} if cfg.bump_head else set()
     return cols
-
-
-def parse_overrides(items: list[str], model_fields, train_fields) -> tuple[dict, dict]:
-    """``["a=1", "b=true"]`` → (model overrides, trainer overrides); values are JSON (or text)."""
-    model, train = {}, {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set must be FIELD=VALUE, got {item!r}")
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
-        if key in model_fields:
-            model[key] = value
-        elif key in train_fields:
-            train[key] = value
-        else:
-            raise ValueError(f"--set field must be a world-model or trainer config field, "
-                             f"got {key!r}")
-    return model, train
 
 
 # ------------------------------------------------------------------ world model

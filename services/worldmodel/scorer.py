@@ -207,8 +207,9 @@ class BoundService:
                 continue
             t0 = time.perf_counter()
             try:
-                epistemic, extrinsic = self.bound.score(self._decision(req))
-                reply = protocol.EfeReply(epistemic=epistemic, extrinsic=extrinsic,
+                terms = self.bound.score(self._decision(req))
+                reply = protocol.EfeReply(epistemic=terms.epistemic, extrinsic=terms.extrinsic,
+                                          bump=terms.bump,
                                           world_model=self.kind, belief_step=self.step,
                                           infer_ms=(time.perf_counter() - t0) * 1e3)
                 query.reply(query.key_expr, reply.encode())
@@ -271,6 +272,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     parser.add_argument("--seed", type=int, default=0, help="random: mixed into each request's")
+    parser.add_argument("--bump", action="store_true",
+                        help="render: answer the bump term on the true bumper state too")
     parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
     transport.add_zenoh_args(parser)
 
@@ -283,7 +286,7 @@ def run(args: argparse.Namespace) -> int:
         from aifnav.models.worldmodel.engine import Engine
 
         engine = Engine.load(args.checkpoint, args.feature, args.device, args.threads)
-    bound = build_bound(args.kind, engine, args.seed)
+    bound = build_bound(args.kind, engine, args.seed, args.bump)
     stop = transport.StopFlag().install()
     with transport.open_session(transport.config_from_args(args)) as session:
         service = BoundService(session, bound, args.robot, engine).start()

@@ -39,8 +39,12 @@ def bump_loss(model, b: Belief, target: torch.Tensor) -> torch.Tensor:
                                               reduction="none")
 
 
+def expected_surprise(p, eps: float):
+    """E[−log p(o^b | C)] of a bump with probability ``p`` (tensor or array, any shape) under
+    the preference p(o^b = 1 | C) = ``eps``, nats."""
+    return -p * math.log(eps) - (1.0 - p) * math.log1p(-eps)
+
+
 def bump_surprise(model, b: Belief) -> torch.Tensor:
     """Expected surprise of the bump modality under the preference C, (…,) nats."""
-    eps = model.cfg.bump_preference
-    p = torch.sigmoid(bump_logit(model, b))
-    return -p * math.log(eps) - (1.0 - p) * math.log1p(-eps)
+    return expected_surprise(torch.sigmoid(bump_logit(model, b)), model.cfg.bump_preference)

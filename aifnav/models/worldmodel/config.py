@@ -186,6 +186,10 @@ class FeatureConfig(_Strict):
     hidden: int = Field(default=1024, ge=1)
     out_dim: int = Field(default=64, ge=1)
     heading_m_per_rad: float = Field(default=0.5, ge=0.0)
+    # how two features are compared (``FeatureEncoder.distance``): "mse", the paper's
+    # MSE(f(a), f(b)); "l2", the Euclidean norm ‖f(a) − f(b)‖, a true metric, which the
+    # "reach" objective needs (its triangle inequality is what stitches trajectories together)
+    distance: Literal["mse", "l2"] = "mse"
 
 
 class FeatureTrainConfig(_Strict):
@@ -205,3 +209,14 @@ class FeatureTrainConfig(_Strict):
     eval_pairs: int = Field(default=4000, ge=10)
     ckpt_every: int = Field(default=500, ge=1)
     seed: int = 0
+    # "odometry" (paper): the distance regresses odometric pose distance of pairs ≤ max_gap apart.
+    # "reach" (an option beyond the paper, #9 item 5): a learned temporal distance. Frames g ≤
+    # ``reach_gap`` steps apart on one recorded trajectory are at most g · ``reach_m_per_step``
+    # apart (a path the robot drove), while random pairs of frames are pushed apart up to
+    # ``reach_cap_m``; the largest metric that the driven paths allow is the shortest driving
+    # time between two views, around the furniture, in metres at ``reach_m_per_step``.
+    objective: Literal["odometry", "reach"] = "odometry"
+    reach_gap: int = Field(default=16, ge=1)
+    reach_m_per_step: float = Field(default=0.06, gt=0)  # 0.3 m/s × 0.2 s: top speed
+    reach_cap_m: float = Field(default=10.0, gt=0)
+    reach_weight: float = Field(default=100.0, gt=0)  # price of a violated path bound

@@ -46,6 +46,13 @@ class FeatureEncoder(nn.Module):
         """(B, 3, H, W) in [0, 1] → (B, D)."""
         return self.mlp(self.pool(self.conv(image - 0.5)).flatten(1))
 
+    def distance(self, fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
+        """The extrinsic term's distance of two features (…, D) × (…, D) → (…,), as configured
+        (``FeatureConfig.distance``): the paper's MSE, or the Euclidean norm."""
+        if self.cfg.distance == "l2":
+            return (fa - fb).pow(2).sum(-1).clamp_min(1e-12).sqrt()
+        return feature_mse(fa, fb)
+
 
 def feature_mse(fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
     """MSE over the feature dimension, (…, D) × (…, D) → (…,): the extrinsic term's distance."""

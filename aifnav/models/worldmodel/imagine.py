@@ -38,7 +38,6 @@ import torch
 
 from aifnav.models.worldmodel.belief import Belief, kl_categorical, sample_st
 from aifnav.models.worldmodel.bump import bump_surprise
-from aifnav.models.worldmodel.feature import feature_mse
 
 
 class EFENoise(NamedTuple):
@@ -114,7 +113,7 @@ def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
         post_l = model.posterior(pred, model.encode(o_hat))                      # (6)
         epistemic[:, t] = kl_categorical(post_l, prior_l).view(n, M * N).mean(1)
         f_hat = model.feature_head(imagined.features()) if from_head else feature(o_hat)
-        extrinsic[:, t] = feature_mse(f_hat, goal).view(n, M * N).mean(1)
+        extrinsic[:, t] = feature.distance(f_hat, goal).view(n, M * N).mean(1)
         if bumps:
             bump[:, t] = bump_surprise(model, imagined).view(n, M * N).mean(1)
         b = pred._replace(s_l=sample_st(post_l, u_post))
