@@ -38,6 +38,9 @@ class StackSpec:
     models: Path = MODELS
     seed: int = 0
     bound: str | None = None
+    # the world model reads the extrinsic and bump terms from ``models/outcome``
+    # (``models/worldmodel/outcome.py``, an option beyond the paper)
+    outcome: bool = False
     lease_ms: int | None = None  # the link lease every session advertises (None: the preset's)
     extra: dict[str, list[str]] = field(default_factory=dict)  # service → extra flags
 
@@ -54,6 +57,8 @@ METHODS: dict[str, StackSpec] = {
     "only-extrinsic": StackSpec(mode="only-extrinsic"),
     "only-epistemic": StackSpec(mode="only-epistemic"),
     "rssm": StackSpec(world_model="rssm"),
+    "outcome": StackSpec(outcome=True),
+    "outcome-extrinsic": StackSpec(outcome=True, mode="only-extrinsic"),
     "gsp": StackSpec(policy="gsp"),
     "cem": StackSpec(policy="cem", extra={"selector": ["--propose-timeout", "900"]}),
     # the bounds (sim only): the same candidates and selector, scored by the sim's truth
@@ -103,6 +108,8 @@ class Stack:
         if s.bound in (None, "render"):
             worldmodel += ["--checkpoint", str(ck / s.world_model), "--feature",
                            str(ck / "feature")]
+        if s.outcome:
+            worldmodel += ["--outcome", str(ck / "outcome")]
         cmds = {
             "router": ["router", *self._zenoh(listen=True)],
             "bridge": ["serve", "bridge", "--backend", "sim", "--robot", s.robot,

@@ -97,3 +97,24 @@ def test_a_strided_model_is_scored_on_the_same_control_steps(states):
     entry, _ = rank.evaluate_model(bumpy, feature, states, args())
     assert "bump_collisions" in entry["rank_fidelity"] and "efe" in entry["collisions"]
     assert np.isfinite(entry["progress_m"]["efe"])
+
+
+def test_an_outcome_model_replaces_the_imagined_extrinsic_and_bump_terms(states):
+    """With an outcome model the extrinsic term ranked is its own (from the decision's two
+    latest frames), not the world model's imagination: the extrinsic fidelity changes, the
+    epistemic one (still the world model's) does not."""
+    from aifnav.models.worldmodel.config import OutcomeConfig
+    from aifnav.models.worldmodel.outcome import OutcomeModel
+
+    model, feature = tiny_models(zero_actions=False)
+    torch.manual_seed(2)
+    outcome = OutcomeModel(OutcomeConfig(channels=(4, 4), hidden=16, action_embed=4,
+                                         pool_hw=(2, 2),
+                                         feature_dim=feature.cfg.out_dim)).eval()
+    plain, _ = rank.evaluate_model(model, feature, states, args())
+    read, _ = rank.evaluate_model(model, feature, states, args(), outcome)
+    assert read["rank_fidelity"]["epistemic"] == plain["rank_fidelity"]["epistemic"]
+    assert read["breakdown"]["per_decision"]["extrinsic"] != \
+        plain["breakdown"]["per_decision"]["extrinsic"]
+    assert np.isfinite(read["rank_fidelity"]["bump_collisions"]) or \
+        all(s.cand_collisions.min() == s.cand_collisions.max() for s in states)

@@ -48,7 +48,8 @@ from services.client.service import open_client
 
 log = logging.getLogger("aifnav.eval.nav")
 
-METHODS = ("ours", "only-extrinsic", "only-epistemic", "rssm", "gsp", "cem",
+METHODS = ("ours", "only-extrinsic", "only-epistemic", "rssm", "gsp", "cem", "outcome",
+           "outcome-extrinsic",
            "random", "oracle", "render", "render-extrinsic", "render-bump",
            "render-extrinsic-bump")
 # the bounds, as every table labels them (never methods: they read the sim's truth)

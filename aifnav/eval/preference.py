@@ -69,7 +69,7 @@ def distances(feature, frames: np.ndarray, goal_rgb: np.ndarray, batch: int = 51
     g = feature(image_tensor(goal_rgb, hw, "cpu"))
     out = []
     for k in range(0, len(frames), batch):
-        x = torch.from_numpy(np.ascontiguousarray(frames[k:k + batch])).permute(0, 3, 1, 2)
+        x = torch.from_numpy(np.array(frames[k:k + batch])).permute(0, 3, 1, 2)
         out.append(feature.distance(feature(x.float().div_(255.0)), g).numpy())
     return np.concatenate(out)
 

@@ -48,11 +48,12 @@ from tqdm import tqdm
 from aifnav.atomic import write_atomic
 from aifnav.data.dataset import resize
 from aifnav.eval.truth import drive, rendered_terms, to_tensor
-from aifnav.models.checkpoint import load_feature, load_policy, load_world_model
+from aifnav.models.checkpoint import load_feature, load_outcome, load_policy, load_world_model
 from aifnav.models.efe import combine
 from aifnav.models.worldmodel.belief import sample_st
 from aifnav.models.worldmodel.feature import spearman
 from aifnav.models.worldmodel.imagine import draw_noise, efe_terms
+from aifnav.models.worldmodel.outcome import outcome_terms
 from aifnav.models.worldmodel.stride import chunk_actions, stride_of, to_control_steps
 from aifnav.sim import patterns
 from aifnav.sim.geodesic import GoalDistance
@@ -80,6 +81,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variant", default="main")
     parser.add_argument("--out", required=True)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--outcome", default=None,
+                        help="outcome model: also score every world model with the extrinsic "
+                             "and bump terms read from it (models/worldmodel/outcome.py)")
 
 
 # ------------------------------------------------------------------ the sim side
@@ -184,7 +188,10 @@ def imagine_frames(model, belief, actions: torch.Tensor, seed: int) -> torch.Ten
     return to_control_steps(torch.stack(out, 1), stride, steps)
 
 
-def evaluate_model(model, feature, states: list[State], args) -> tuple[dict, list]:
+def evaluate_model(model, feature, states: list[State], args, outcome=None
+                   ) -> tuple[dict, list]:
+    """``outcome``: an outcome model whose extrinsic and bump terms replace the imagined ones
+    (from the decision's two latest frames); the epistemic term stays the world model's."""
 
     cmd_names = list(COMMANDS)
     pairs = [(i, j) for i in range(len(cmd_names)) for j in range(i + 1, len(cmd_names))]
@@ -225,6 +232,10 @@ def evaluate_model(model, feature, states: list[State], args) -> tuple[dict, lis
                           args.M, args.N, generator=gen, with_bump=True)
         epi, ext, bump = (None if x is None else to_control_steps(x, stride, args.horizon).numpy()
                           for x in terms)
+        if outcome is not None:
+            ext, bump = (x.numpy() for x in outcome_terms(
+                outcome, feature, to_tensor(st.warm_frames[-2:]),
+                torch.from_numpy(st.candidates).float(), goal_f))
         r_epi, r_ext = (x.mean(1).numpy() for x in rendered_terms(
             model, feature, belief, st.candidates, st.cand_frames, goal_f, seed))
         g = combine(epi, ext, args.n, "full", bump)
@@ -369,6 +380,11 @@ def run(args: argparse.Namespace) -> int:
         entry["checkpoint"] = str(ckpt)
         results[name] = entry
         save_strip(out / f"strip_{name}.png", strips, name)
+        if args.outcome:
+            log.info("the same with the outcome model %s", args.outcome)
+            entry, _ = evaluate_model(model, feature, states, args, load_outcome(args.outcome))
+            entry["checkpoint"], entry["outcome"] = str(ckpt), str(args.outcome)
+            results[f"{name}+{Path(args.outcome).name}"] = entry
     meta = {k: v for k, v in vars(args).items() if k != "func"}
     blob = json.dumps({"args": meta, "models": results}, indent=1)
     write_atomic(out / "rank.json", lambda tmp: Path(tmp).write_text(blob))

@@ -38,8 +38,9 @@ from torch import nn
 from aifnav.atomic import write_atomic
 from aifnav.models.policy.config import CONFIGS as POLICY_CONFIGS
 from aifnav.models.policy.registry import POLICIES
-from aifnav.models.worldmodel.config import FeatureConfig, WorldModelConfig
+from aifnav.models.worldmodel.config import FeatureConfig, OutcomeConfig, WorldModelConfig
 from aifnav.models.worldmodel.feature import FeatureEncoder
+from aifnav.models.worldmodel.outcome import OutcomeModel
 from aifnav.models.worldmodel.registry import WORLD_MODELS, build_world_model
 
 FORMAT = "aifnav-checkpoint"
@@ -57,9 +58,12 @@ def build_model(kind: str, model_cfg: dict, **kwargs) -> nn.Module:
         return build_world_model(WorldModelConfig.model_validate(model_cfg))
     if kind == "feature":
         return FeatureEncoder(FeatureConfig.model_validate(model_cfg))
+    if kind == "outcome":
+        return OutcomeModel(OutcomeConfig.model_validate(model_cfg))
     if kind in POLICIES:
         return POLICIES[kind](POLICY_CONFIGS[kind].model_validate(model_cfg), **kwargs)
-    raise ValueError(f"kind must be one of {sorted([*WORLD_MODELS, 'feature', *POLICIES])}, "
+    raise ValueError(f"kind must be one of "
+                     f"{sorted([*WORLD_MODELS, 'feature', 'outcome', *POLICIES])}, "
                      f"got {kind!r}")
 
 
@@ -198,6 +202,11 @@ def load_world_model(path: str | Path, device: str = "cpu") -> nn.Module:
 def load_feature(path: str | Path, device: str = "cpu") -> nn.Module:
     """The feature encoder f stored in ``path``, in eval mode."""
     return _load_family(path, device, ("feature",), "the feature encoder")
+
+
+def load_outcome(path: str | Path, device: str = "cpu") -> nn.Module:
+    """The outcome model stored in ``path`` (``models/worldmodel/outcome.py``), in eval mode."""
+    return _load_family(path, device, ("outcome",), "the outcome model")
 
 
 def load_policy(path: str | Path, device: str = "cpu", which: str = "ema") -> nn.Module:

@@ -138,8 +138,9 @@ def run(args: argparse.Namespace) -> int:
         tcfg = presets.apply_preset(FeatureTrainConfig(), presets.FEATURE_TRAIN_PRESETS,
                                     args.preset)
         preset = args.preset
-    if args.overrides and not resume:
-        model_set, train_set = parse_overrides(args.overrides, FeatureConfig.model_fields,
+    overrides = getattr(args, "overrides", [])
+    if overrides and not resume:
+        model_set, train_set = parse_overrides(overrides, FeatureConfig.model_fields,
                                                FeatureTrainConfig.model_fields)
         cfg = FeatureConfig.model_validate({**cfg.model_dump(), **model_set})
         tcfg = FeatureTrainConfig.model_validate({**tcfg.model_dump(), **train_set})

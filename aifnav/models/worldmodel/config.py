@@ -220,3 +220,33 @@ class FeatureTrainConfig(_Strict):
     reach_m_per_step: float = Field(default=0.06, gt=0)  # 0.3 m/s × 0.2 s: top speed
     reach_cap_m: float = Field(default=10.0, gt=0)
     reach_weight: float = Field(default=100.0, gt=0)  # price of a violated path bound
+
+
+class OutcomeConfig(_Strict):
+    """The outcome model (``outcome.py``, an option beyond the paper): from the two latest frames
+    and a candidate's commands, the preference modalities of each future step — f(o_{t+k}) and
+    the bump. Encoder as f's ((16, 32, 64) k3 s2 p1, pooled), on the two frames stacked."""
+
+    image_hw: tuple[int, int] = presets.WORLD_MODEL_HW
+    channels: tuple[int, ...] = (16, 32, 64)
+    pool_hw: tuple[int, int] = (4, 5)
+    hidden: int = Field(default=256, ge=1)  # GRU state
+    action_embed: int = Field(default=32, ge=1)
+    feature_dim: int = Field(default=64, ge=1)  # f's out_dim
+    bump_preference: float = Field(default=0.01, gt=0.0, lt=1.0)  # p(bump | C), as bump.py
+
+
+class OutcomeTrainConfig(_Strict):
+    """Windows of ``horizon`` steps drawn within one episode of each dataset, batch of
+    ``batch_size``; targets are f(o) of the recorded frames (precomputed with the feature
+    checkpoint) and the recorded bumper flags. ``held_out``: last episodes of each dataset."""
+
+    batch_size: int = Field(default=32, ge=1)
+    updates: int = Field(default=6000, ge=1)
+    lr: float = Field(default=1e-3, gt=0)
+    horizon: int = Field(default=64, ge=1)  # T_F
+    bump_weight: float = Field(default=1.0, ge=0.0)
+    held_out: int = Field(default=1, ge=0)
+    eval_windows: int = Field(default=256, ge=1)
+    ckpt_every: int = Field(default=500, ge=1)
+    seed: int = 0

@@ -13,9 +13,10 @@ import torch
 
 from aifnav import presets
 from aifnav.data.dataset import resize
-from aifnav.models.checkpoint import load_feature, load_world_model
+from aifnav.models.checkpoint import load_feature, load_outcome, load_world_model
 from aifnav.models.worldmodel.belief import Belief
 from aifnav.models.worldmodel.imagine import efe_terms
+from aifnav.models.worldmodel.outcome import outcome_terms
 from aifnav.models.worldmodel.stride import (
     StridedBelief,
     chunk_actions,
@@ -52,7 +53,8 @@ class Engine:
     """
 
     def __init__(self, model: torch.nn.Module, feature: torch.nn.Module,
-                 device: torch.device, channels_last: bool = True) -> None:
+                 device: torch.device, channels_last: bool = True,
+                 outcome: torch.nn.Module | None = None) -> None:
         fmt = torch.channels_last if channels_last else torch.contiguous_format
         self.model = model.to(device, memory_format=fmt).eval()
         self.feature_net = feature.to(device, memory_format=fmt).eval()
@@ -60,14 +62,24 @@ class Engine:
         self.kind = model.cfg.kind
         self.hw = tuple(model.cfg.image_hw)
         self.stride = stride_of(model)  # control steps per model step (stride.py)
+        # the outcome model (outcome.py, an option): when set, the extrinsic and bump terms are
+        # read from it and the world model answers the epistemic term
+        self.outcome = None if outcome is None else outcome.to(device).eval()
 
     @classmethod
     def load(cls, checkpoint: str | Path, feature: str | Path, device: str = "auto",
-             threads: int = 0) -> Engine:
+             threads: int = 0, outcome: str | Path | None = None) -> Engine:
         if threads > 0:
             torch.set_num_threads(threads)
         dev = pick_device(device)
-        return cls(load_world_model(checkpoint, str(dev)), load_feature(feature, str(dev)), dev)
+        f = load_feature(feature, str(dev))
+        out = None
+        if outcome is not None:
+            out = load_outcome(outcome, str(dev))
+            if out.cfg.feature_dim != f.cfg.out_dim:
+                raise ValueError(f"outcome {outcome}: feature_dim {out.cfg.feature_dim} must be "
+                                 f"f's out_dim {f.cfg.out_dim} ({feature})")
+        return cls(load_world_model(checkpoint, str(dev)), f, dev, outcome=out)
 
     def _image(self, rgb: np.ndarray) -> torch.Tensor:
         return image_tensor(rgb, self.hw, self.device)
@@ -126,3 +138,22 @@ class Engine:
                     to_control_steps(x, self.stride, p + steps, pending)[:, p:].cpu().numpy()
                     for x in terms)
         return out if with_bump else out[:2]
+
+    @torch.inference_mode()
+    def outcome_terms(self, frames: list[np.ndarray], candidates: np.ndarray,
+                      goal_feature: torch.Tensor, prefix: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """Extrinsic and bump terms (n, T_F) from the outcome model: ``frames`` the two latest
+        camera frames (oldest first), the rest as :meth:`efe` takes them."""
+        if self.outcome is None:
+            raise RuntimeError("this engine has no outcome model (Engine.load(outcome=...))")
+        if len(frames) != 2:
+            raise ValueError(f"frames must be the 2 latest camera frames, got {len(frames)}")
+        hw = tuple(self.outcome.cfg.image_hw)
+        x = torch.cat([image_tensor(f, hw, self.device) for f in frames])  # (2, 3, h, w)
+        cand = torch.as_tensor(candidates, dtype=torch.float32, device=self.device)
+        lead = None
+        if prefix is not None and len(prefix):
+            lead = torch.as_tensor(prefix, dtype=torch.float32, device=self.device).view(-1, 2)
+        ext, bump = outcome_terms(self.outcome, self.feature_net, x, cand, goal_feature, lead)
+        return ext.cpu().numpy(), bump.cpu().numpy()

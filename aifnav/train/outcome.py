@@ -1,0 +1,208 @@
+"""``aifnav train outcome``: train the outcome model (``models/worldmodel/outcome.py``).
+
+Windows of T_F = ``horizon`` steps inside one recorded episode: the two frames o_{t−1}, o_t, the
+recorded commands a_t … a_{t+T−1}, and as targets f(o_{t+1}) … f(o_{t+T}) (the feature encoder's
+output on the recorded frames, computed once at start) and the bumper flags of steps t … t+T−1
+(``Dataset.bumps``). Loss: MSE of the predicted features (mean over steps and dimensions) +
+``bump_weight`` × binary cross-entropy of the bump. Several datasets may be given (e.g. roaming
+without contact and the careless-operator data with contacts); the last ``held_out`` episodes of
+each are held out.
+
+Held-out metrics at horizons 8 / 32 / 64: ``feat_ratio_k`` = MSE(f̂_k, f(o_{t+k})) divided by
+the MSE of predicting no change, f(o_t) (< 1: it knows where the commands take the robot), and
+``bump_auc``: the area under the ROC of p̂ against the recorded bumps (0.5 = chance).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.stats import rankdata
+from tqdm import tqdm
+
+from aifnav.data.dataset import Dataset
+from aifnav.data.windows import split_episodes
+from aifnav.models.checkpoint import load_feature
+from aifnav.models.worldmodel.config import OutcomeConfig, OutcomeTrainConfig
+from aifnav.models.worldmodel.outcome import OutcomeModel
+from aifnav.models.worldmodel.registry import count_parameters
+from aifnav.train.loop import TrainLoop, columns, parse_overrides, saved_configs
+
+log = logging.getLogger(__name__)
+
+HORIZONS = (8, 32, 64)
+CSV_FIELDS = ["step", "loss", "feature", "bump", *[f"feat_ratio_{k}" for k in HORIZONS],
+              "bump_auc", "seconds"]
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", nargs="+", required=True, help="dataset directories")
+    parser.add_argument("--feature", default="models/feature", help="feature encoder f")
+    parser.add_argument("--out", required=True, help="checkpoint directory")
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--updates", type=int, default=None)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="FIELD=VALUE", help="override a model or trainer config field")
+
+
+@dataclass
+class Source:
+    """One dataset: frames (memory-mapped), commands, bumps, f of every frame, episode spans."""
+
+    frames: np.ndarray  # (N, h, w, 3) uint8
+    actions: np.ndarray  # (N, 2)
+    bumps: np.ndarray  # (N,)
+    features: np.ndarray  # (N, D) f(o)
+    train: np.ndarray  # (E, 2) spans
+    held: np.ndarray  # (E', 2) spans
+
+
+@torch.inference_mode()
+def features_of(feature, frames: np.ndarray, batch: int = 1024) -> np.ndarray:
+    out = []
+    for k in tqdm(range(0, len(frames), batch), desc="f of the frames", leave=False):
+        x = torch.from_numpy(np.array(frames[k:k + batch])).permute(0, 3, 1, 2)
+        out.append(feature(x.float().div_(255.0)).numpy())
+    return np.concatenate(out)
+
+
+def open_sources(paths, feature, hw, held_out: int) -> list[Source]:
+    sources = []
+    for p in paths:
+        ds = Dataset.open(p)
+        frames = ds.frames(hw)
+        train, held = split_episodes(ds, held_out)
+        sources.append(Source(frames, ds.actions, ds.bumps.astype(np.float32),
+                              features_of(feature, frames), ds.episodes[train],
+                              ds.episodes[held]))
+    return sources
+
+
+def draw(sources: list[Source], n: int, horizon: int, rng, held: bool = False):
+    """n windows: (source, t) with o_{t−1} … o_{t+horizon} inside one episode."""
+    spans = [s.held if held else s.train for s in sources]
+    room = [np.clip(sp[:, 1] - sp[:, 0] - horizon - 1, 0, None) for sp in spans]
+    weights = np.array([r.sum() for r in room], np.float64)
+    if weights.sum() <= 0:
+        raise ValueError(f"no episode is longer than horizon + 2 = {horizon + 2} steps")
+    picks = []
+    for src in rng.choice(len(sources), n, p=weights / weights.sum()):
+        r = room[src]
+        ep = rng.choice(len(r), p=r / r.sum())
+        picks.append((int(src), int(spans[src][ep, 0] + 1 + rng.integers(0, r[ep]))))
+    return picks
+
+
+def batch(sources: list[Source], picks, horizon: int):
+    """→ frames (B, 2, 3, h, w), commands (B, T, 2), f targets (B, T, D), bumps (B, T), f(o_t)."""
+    frames, acts, feats, bumps, now = [], [], [], [], []
+    for src, t in picks:
+        s = sources[src]
+        frames.append(s.frames[t - 1:t + 1])
+        acts.append(s.actions[t:t + horizon])
+        feats.append(s.features[t + 1:t + 1 + horizon])
+        bumps.append(s.bumps[t:t + horizon])
+        now.append(s.features[t])
+    x = torch.from_numpy(np.stack(frames)).permute(0, 1, 4, 2, 3).float().div_(255.0)
+    return (x, torch.from_numpy(np.stack(acts)), torch.from_numpy(np.stack(feats)),
+            torch.from_numpy(np.stack(bumps)), torch.from_numpy(np.stack(now)))
+
+
+def auc(score: np.ndarray, label: np.ndarray) -> float:
+    """ROC area by the rank-sum (Mann–Whitney) identity; NaN without both classes."""
+    pos = label > 0.5
+    n1, n0 = int(pos.sum()), int((~pos).sum())
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    r = rankdata(score)
+    return float((r[pos].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+@torch.inference_mode()
+def evaluate(model, sources, picks, horizon: int) -> dict:
+    model.eval()
+    x, a, f, b, now = batch(sources, picks, horizon)
+    f_hat, logit = model(x, a)
+    model.train()
+    res = {}
+    for k in HORIZONS:
+        if k <= horizon:
+            err = (f_hat[:, k - 1] - f[:, k - 1]).pow(2).mean()
+            static = (now - f[:, k - 1]).pow(2).mean()
+            res[f"feat_ratio_{k}"] = float(err / static.clamp_min(1e-12))
+    res["bump_auc"] = auc(logit.flatten().numpy(), b.flatten().numpy())
+    return res
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    resume = args.resume and (out / "config.json").is_file()
+    if resume:
+        info, cfg, tcfg = saved_configs(out, OutcomeConfig, OutcomeTrainConfig)
+    else:
+        cfg, tcfg = OutcomeConfig(), OutcomeTrainConfig()
+        if getattr(args, "overrides", []):
+            m, t = parse_overrides(args.overrides, OutcomeConfig.model_fields,
+                                   OutcomeTrainConfig.model_fields)
+            cfg = OutcomeConfig.model_validate({**cfg.model_dump(), **m})
+            tcfg = OutcomeTrainConfig.model_validate({**tcfg.model_dump(), **t})
+    if args.updates is not None:
+        tcfg = tcfg.model_copy(update={"updates": args.updates})
+    feature = load_feature(args.feature)
+    if feature.cfg.out_dim != cfg.feature_dim or tuple(feature.cfg.image_hw) != cfg.image_hw:
+        raise ValueError(f"--feature {args.feature}: out_dim {feature.cfg.out_dim} and image_hw "
+                         f"{tuple(feature.cfg.image_hw)} must match the outcome model's "
+                         f"feature_dim {cfg.feature_dim} and image_hw {cfg.image_hw}")
+    sources = open_sources(args.data, feature, cfg.image_hw, tcfg.held_out)
+    held = draw(sources, tcfg.eval_windows, tcfg.horizon,
+                np.random.default_rng([tcfg.seed, 10**9]), held=True)
+
+    torch.manual_seed(tcfg.seed)
+    model = OutcomeModel(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
+    meta = {"kind": "outcome", "model": cfg.model_dump(mode="json"),
+            "train": tcfg.model_dump(mode="json"), "data": [str(d) for d in args.data],
+            "feature_checkpoint": str(args.feature), "parameters": count_parameters(model)}
+    loop = TrainLoop(out, model, opt, meta, total=tcfg.updates, csv_fields=CSV_FIELDS,
+                     panels=columns(["loss", "feat_ratio_32", "bump_auc"]),
+                     title="outcome model", desc="train outcome")
+    if resume:
+        loop.resume()
+
+    def one_update(step: int):
+        rng = np.random.default_rng([tcfg.seed, step])
+
+        def update():
+            x, a, f, b, _ = batch(sources, draw(sources, tcfg.batch_size, tcfg.horizon, rng),
+                                  tcfg.horizon)
+            f_hat, logit = model(x, a)
+            feat = (f_hat - f).pow(2).mean()
+            bump = F.binary_cross_entropy_with_logits(logit, b)
+            loss = feat + tcfg.bump_weight * bump
+            return loss, {"loss": float(loss.detach()), "feature": float(feat.detach()),
+                          "bump": float(bump.detach())}
+
+        return [update]
+
+    res: dict = {}
+
+    def end_round(last: bool) -> None:
+        nonlocal res
+        if loop.step % tcfg.ckpt_every == 0 or last:
+            res = evaluate(model, sources, held, tcfg.horizon)
+            loop.rows[-1].update({k: f"{v:.4f}" for k, v in res.items()})
+            loop.save(eval=res)
+            log.info("update %d: held-out %s", loop.step, res)
+
+    loop.run((one_update(s) for s in itertools.count(loop.step)), end_round)
+    log.info("done: %d updates, %.0f s; held-out %s", loop.step, loop.seconds, res)
+    return 0
