@@ -7,6 +7,8 @@ un-normalised and clipped to the TurtleBot limits of :mod:`aifnav.presets`.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 from torch import nn
@@ -97,3 +99,30 @@ def propose_inputs(images, past_actions, num_candidates: int, hw: tuple[int, int
     device = normalizer.a_min.device
     imgs = torch.from_numpy(prepare_images(images, hw)).to(device)
     return imgs, normalizer.normalize(torch.from_numpy(past_np).to(device)), past_np
+
+
+class ProposeCall(NamedTuple):
+    """One robot's propose request as ``propose`` takes it (its arguments, by name)."""
+
+    images: object  # (2, H, W, 3) uint8 [o_{t-1}, o_t]
+    past_actions: object  # (2, 2) [a_{t-2}, a_{t-1}]
+    num_candidates: int
+    seed: int | None = None
+    n: int = 0
+
+
+def batch_inputs(calls: list[ProposeCall], hw: tuple[int, int], past_steps: int,
+                 normalizer: ActionNormalizer
+                 ) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
+    """:func:`propose_inputs` of several calls, stacked: images (R, 2, h, w, 3), normalised past
+    (R, past_steps, 2), and each call's raw past actions."""
+    parts = [propose_inputs(c.images, c.past_actions, c.num_candidates, hw, past_steps,
+                            normalizer) for c in calls]
+    imgs, past, past_np = zip(*parts, strict=True)
+    return torch.stack(imgs), torch.stack(past), list(past_np)
+
+
+def split_rows(x, counts: list[int]) -> list:
+    """(sum(counts), …) → one (count, …) piece per call."""
+    bounds = np.cumsum([0, *counts])
+    return [x[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]

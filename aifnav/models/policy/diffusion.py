@@ -32,7 +32,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from aifnav.models.policy.actions import ActionNormalizer, clip_velocity, propose_inputs
+from aifnav.models.policy.actions import (
+    ActionNormalizer,
+    ProposeCall,
+    batch_inputs,
+    clip_velocity,
+    split_rows,
+)
 from aifnav.models.policy.config import DiffusionConfig
 from aifnav.models.policy.ddim import NoiseSchedule
 from aifnav.models.policy.obs_encoder import ObsEncoder
@@ -87,18 +93,27 @@ class DiffusionPolicy(nn.Module):
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, past: torch.Tensor,
-               generator: torch.Generator) -> torch.Tensor:
-        """DDIM reverse process. cond (B, C), past (B, 2, 2) normalised → (B, horizon, 2)."""
+               generator: torch.Generator | list[tuple[torch.Generator, int]]) -> torch.Tensor:
+        """DDIM reverse process. cond (B, C), past (B, 2, 2) normalised → (B, horizon, 2).
+
+        ``generator``: one for all B rows, or (generator, rows) per request of a batch, each
+        drawing its rows' noise as it would alone (so a batched request gets its own numbers)."""
         p, steps = self.cfg.past_steps, self.cfg.infer_steps
         shape = (cond.shape[0], self.cfg.horizon, 2)
-        x = torch.randn(shape, generator=generator).to(cond)  # a_{t,K} ~ N(0, I)
+        gens = generator if isinstance(generator, list) else [(generator, shape[0])]
+
+        def randn() -> torch.Tensor:
+            return torch.cat([torch.randn((rows, *shape[1:]), generator=g)
+                              for g, rows in gens]).to(cond)
+
+        x = randn()  # a_{t,K} ~ N(0, I)
         inpaint = self.cfg.inpaint_past and p > 0
         for k in self.schedule.timesteps(steps):
             if inpaint:  # 1. the known past actions, clean, at every step
                 x[:, :p] = past
             kk = torch.full((shape[0],), k, dtype=torch.long, device=cond.device)
             eps = self.unet(x, kk, cond)  # 2. predicted noise
-            noise = torch.randn(shape, generator=generator).to(cond) if self.cfg.eta > 0 else None
+            noise = randn() if self.cfg.eta > 0 else None
             x = self.schedule.ddim_step(eps, k, x, steps, self.cfg.eta, noise)  # 3. step
         if inpaint:
             x[:, :p] = past
@@ -108,12 +123,22 @@ class DiffusionPolicy(nn.Module):
     def propose(self, images, past_actions, num_candidates: int, seed: int | None = None,
                 n: int = 0) -> np.ndarray:
         """images (2, H, W, 3) uint8 [o_{t-1}, o_t], past (2, 2) → (num, 2 + T_F, 2) float32."""
+        return self.propose_batch([ProposeCall(images, past_actions, num_candidates, seed, n)])[0]
+
+    @torch.no_grad()
+    def propose_batch(self, calls: list[ProposeCall]) -> list[np.ndarray]:
+        """:meth:`propose` of several robots in one batched reverse process: each call's images
+        encoded once, its candidates sampled from its own seed; → one (num, 2 + T_F, 2) each."""
         c = self.cfg
-        imgs, past, past_np = propose_inputs(images, past_actions, num_candidates, c.image_hw,
-                                             c.past_steps, self.normalizer)
-        cond = self.encoder(imgs[None]).expand(num_candidates, -1)  # encode once, (n, C)
-        x = self.sample(cond, past[None].expand(num_candidates, -1, -1), make_generator(seed))
-        a = clip_velocity(self.normalizer.unnormalize(x[:, : self.cfg.seq_len]).cpu().numpy())
-        if self.cfg.past_steps:
-            a[:, : self.cfg.past_steps] = past_np  # exactly what was executed
-        return a  # (n, 2 + T_F, 2)
+        imgs, past, past_np = batch_inputs(calls, c.image_hw, c.past_steps, self.normalizer)
+        counts = [call.num_candidates for call in calls]
+        reps = torch.tensor(counts, device=imgs.device)
+        cond = self.encoder(imgs).repeat_interleave(reps, 0)  # (Σ num, C)
+        gens = [(make_generator(call.seed), k) for call, k in zip(calls, counts, strict=True)]
+        x = self.sample(cond, past.repeat_interleave(reps, 0), gens)
+        a = clip_velocity(self.normalizer.unnormalize(x[:, : c.seq_len]).cpu().numpy())
+        out = split_rows(a, counts)
+        if c.past_steps:
+            for cand, done in zip(out, past_np, strict=True):
+                cand[:, : c.past_steps] = done  # exactly what was executed
+        return out  # each (num, 2 + T_F, 2)

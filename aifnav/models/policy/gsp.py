@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from aifnav.models.policy.actions import ActionNormalizer, clip_velocity, propose_inputs
+from aifnav.models.policy.actions import ActionNormalizer, ProposeCall, batch_inputs, clip_velocity
 from aifnav.models.policy.config import GSPConfig
 from aifnav.models.policy.diffusion import make_generator
 from aifnav.models.policy.obs_encoder import ObsEncoder
@@ -66,12 +66,21 @@ class GaussianSamplingPolicy(nn.Module):
     def propose(self, images, past_actions, num_candidates: int, seed: int | None = None,
                 n: int = 0) -> np.ndarray:
         """images (2, H, W, 3) uint8, past (2, 2) → (num, 2 + T_F, 2) float32."""
+        return self.propose_batch([ProposeCall(images, past_actions, num_candidates, seed, n)])[0]
+
+    @torch.no_grad()
+    def propose_batch(self, calls: list[ProposeCall]) -> list[np.ndarray]:
+        """:meth:`propose` of several robots: one forward pass for all their images, each
+        call's samples from its own seed; → one (num, 2 + T_F, 2) each."""
         c = self.cfg
-        imgs, past, past_np = propose_inputs(images, past_actions, num_candidates, c.image_hw,
-                                             c.past_steps, self.normalizer)
-        mean, logvar = self(imgs[None], past[None])  # (1, T_F, 2)
-        z = torch.randn((num_candidates, *mean.shape[1:]), generator=make_generator(seed))
-        x = mean + (0.5 * logvar).exp() * z.to(mean)
-        future = clip_velocity(self.normalizer.unnormalize(x).cpu().numpy())
-        past_rep = np.broadcast_to(past_np, (num_candidates, *past_np.shape))
-        return np.concatenate([past_rep, future], 1).astype(np.float32)  # (n, 2 + T_F, 2)
+        imgs, past, past_np = batch_inputs(calls, c.image_hw, c.past_steps, self.normalizer)
+        mean, logvar = self(imgs, past)  # (R, T_F, 2)
+        out = []
+        for r, call in enumerate(calls):
+            k = call.num_candidates
+            z = torch.randn((k, *mean.shape[1:]), generator=make_generator(call.seed))
+            x = mean[r: r + 1] + (0.5 * logvar[r: r + 1]).exp() * z.to(mean)
+            future = clip_velocity(self.normalizer.unnormalize(x).cpu().numpy())
+            past_rep = np.broadcast_to(past_np[r], (k, *past_np[r].shape))
+            out.append(np.concatenate([past_rep, future], 1).astype(np.float32))
+        return out  # each (num, 2 + T_F, 2)

@@ -11,6 +11,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from aifnav.models.policy.actions import ProposeCall
 from aifnav.models.policy.cem import CEMPolicy
 from aifnav.models.policy.diffusion import DiffusionPolicy
 from aifnav.models.policy.gsp import GaussianSamplingPolicy
@@ -25,6 +26,16 @@ class Policy(Protocol):
         """images (2, H, W, 3) uint8 [o_{t-1}, o_t], past_actions (2, 2) [a_{t-2}, a_{t-1}]
         → candidates (C, 2 + T_F, 2) float32, the past actions first, inside velocity limits."""
         ...
+
+
+def propose_batch(policy: Policy, calls: list[ProposeCall]) -> list[np.ndarray]:
+    """Several robots' proposals: in one batched pass where the policy has one
+    (``propose_batch``: diffusion, GSP), else one call after another (CEM, whose scorer asks
+    each robot's world model in turn). Each result is what ``propose`` gives that call alone."""
+    batched = getattr(policy, "propose_batch", None)
+    if batched is not None:
+        return batched(list(calls))
+    return [policy.propose(*call) for call in calls]
 
 
 POLICIES: dict[str, type] = {

@@ -1,4 +1,5 @@
-"""The world model as the service uses it: numpy in, numpy out, one robot's belief at a time.
+"""The world model as the service uses it: numpy in, numpy out, one robot's belief per request
+(several robots' requests in one batched rollout: ``Engine.efe_many``).
 
 Images arrive as camera frames (240×320 RGB uint8) and are shrunk exactly as the dataset was
 (``aifnav.data.dataset.resize``), so the service sees what training saw.
@@ -7,6 +8,7 @@ Images arrive as camera frames (240×320 RGB uint8) and are shrunk exactly as th
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -15,7 +17,7 @@ from aifnav import presets
 from aifnav.data.dataset import resize
 from aifnav.models.checkpoint import load_feature, load_world_model
 from aifnav.models.worldmodel.belief import Belief
-from aifnav.models.worldmodel.imagine import efe_terms
+from aifnav.models.worldmodel.imagine import EfeJob, draw_noise, efe_terms_batch
 from aifnav.models.worldmodel.stride import (
     StridedBelief,
     chunk_actions,
@@ -32,6 +34,18 @@ def image_tensor(rgb: np.ndarray, hw: tuple[int, int] = presets.WORLD_MODEL_HW,
     small = resize(rgb, hw)
     return (torch.from_numpy(np.ascontiguousarray(small)).to(device)
             .permute(2, 0, 1).unsqueeze(0).float().div_(255.0))
+
+
+class EfeCall(NamedTuple):
+    """One robot's EFE request as :meth:`Engine.efe` takes it."""
+
+    belief: Belief | StridedBelief
+    candidates: np.ndarray  # (n, T_F, 2)
+    goal_feature: torch.Tensor  # (D,) f(o_g)
+    M: int
+    N: int
+    seed: int | None
+    prefix: np.ndarray | None = None  # (P, 2)
 
 
 def pick_device(device: str) -> torch.device:
@@ -105,24 +119,45 @@ class Engine:
         plan); every candidate imagines them first, and their steps are not returned.
         ``with_bump``: a third, the bump modality's term (n, T_F), None without a bump head.
         """
+        call = EfeCall(belief, candidates, goal_feature, M, N, seed, prefix)
+        return self.efe_many([call], with_bump)[0]
+
+    @torch.inference_mode()
+    def efe_many(self, calls: list[EfeCall], with_bump: bool = False
+                 ) -> list[tuple[np.ndarray, ...]]:
+        """:meth:`efe` of several requests (several robots' beliefs) in one batched rollout
+        (``imagine.efe_terms_batch``); each result equals that call alone up to float rounding."""
+        jobs, spans = zip(*(self._job(c) for c in calls), strict=True) if calls else ((), ())
+        results = efe_terms_batch(self.model, self.feature_net, list(jobs), with_bump=True)
+        out = []
+        for terms, (p, steps, pending) in zip(results, spans, strict=True):
+            got = tuple(None if x is None else
+                        to_control_steps(x, self.stride, p + steps, pending)[:, p:].cpu().numpy()
+                        for x in terms)
+            out.append(got if with_bump else got[:2])
+        return out
+
+    def _job(self, call: EfeCall) -> tuple[EfeJob, tuple[int, int, int]]:
+        """One call → its rollout job (own noise, prefix and a strided model's pending actions
+        put first) and what maps the job's model steps back: (prefix P, T_F, pending)."""
         gen = torch.Generator(device=self.device)
-        gen.manual_seed(int(seed) if seed is not None else int(torch.seed() % 2**63))
-        cand = torch.as_tensor(candidates, dtype=torch.float32, device=self.device)
+        gen.manual_seed(int(call.seed) if call.seed is not None else int(torch.seed() % 2**63))
+        cand = torch.as_tensor(call.candidates, dtype=torch.float32, device=self.device)
         n, steps = cand.shape[:2]
         lead = torch.zeros(0, 2, device=self.device)
-        if prefix is not None and len(prefix):
-            lead = torch.as_tensor(prefix, dtype=torch.float32, device=self.device).view(-1, 2)
+        if call.prefix is not None and len(call.prefix):
+            lead = torch.as_tensor(call.prefix, dtype=torch.float32,
+                                   device=self.device).view(-1, 2)
         p = len(lead)
-        pending = 0
+        pending, belief = 0, call.belief
         if self.stride > 1:  # imagine the executed-but-unfolded actions first, then the chunks
             done = belief.lead(self.device)
             pending, belief = len(done), belief.belief
             cand = chunk_actions(cand, self.stride, torch.cat([done, lead]))
         elif p:
             cand = torch.cat([lead.expand(n, p, 2), cand], dim=1)
-        terms = efe_terms(self.model, self.feature_net, belief, cand, goal_feature, M, N,
-                          generator=gen, with_bump=True)
-        out = tuple(None if x is None else
-                    to_control_steps(x, self.stride, p + steps, pending)[:, p:].cpu().numpy()
-                    for x in terms)
-        return out if with_bump else out[:2]
+        if cand.dim() != 3:
+            raise ValueError(f"candidates must be (n, T_F, 2), got {tuple(cand.shape)}")
+        noise = draw_noise(self.model, cand.shape[1], call.M, call.N, gen, belief.d_l.dtype,
+                           self.device)
+        return EfeJob(belief, cand, call.goal_feature, call.M, call.N, noise), (p, steps, pending)

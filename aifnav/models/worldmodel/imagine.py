@@ -67,6 +67,29 @@ def draw_noise(model, steps: int, m: int, n: int, generator: torch.Generator | N
     return EFENoise(*(x.to(device) for x in noise))
 
 
+class EfeJob(NamedTuple):
+    """One request of a batched EFE call: its own belief, candidates, goal and samples."""
+
+    belief: Belief  # batch 1
+    candidates: torch.Tensor  # (n, T, 2)
+    goal_feature: torch.Tensor  # (D,)
+    M: int
+    N: int
+    noise: EFENoise  # drawn for this job alone (draw_noise with its T, M, N)
+
+
+def _check_job(model, job: EfeJob) -> None:
+    if job.belief.batch != 1:
+        raise ValueError(f"belief must have batch 1 (the robot's current belief), "
+                         f"got {job.belief.batch}")
+    c = job.candidates
+    if c.dim() != 3 or c.shape[-1] != model.cfg.action_dim:
+        raise ValueError(f"candidates must be (n, T_F, {model.cfg.action_dim}), "
+                         f"got {tuple(c.shape)}")
+    if job.M < 1 or job.N < 1:
+        raise ValueError(f"M and N must be >= 1, got M={job.M}, N={job.N}")
+
+
 @torch.no_grad()
 def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
               goal_feature: torch.Tensor, M: int, N: int,
@@ -81,41 +104,89 @@ def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
     modality's expected surprise under its preference (n, T_F) (``bump.py``), or None for a model
     without a bump head.
     """
-    if belief.batch != 1:
-        raise ValueError(f"belief must have batch 1 (the robot's current belief), "
-                         f"got {belief.batch}")
-    if candidates.dim() != 3 or candidates.shape[-1] != model.cfg.action_dim:
-        raise ValueError(f"candidates must be (n, T_F, {model.cfg.action_dim}), "
-                         f"got {tuple(candidates.shape)}")
-    if M < 1 or N < 1:
-        raise ValueError(f"M and N must be >= 1, got M={M}, N={N}")
-    n, steps, _ = candidates.shape
-    dtype, device = belief.d_l.dtype, belief.d_l.device
+    job = EfeJob(belief, candidates, goal_feature, M, N, noise)
+    _check_job(model, job)
     if noise is None:
-        noise = draw_noise(model, steps, M, N, generator, dtype, device)
-    gh, gl = noise.h.shape[-1], noise.prior.shape[-1]
-    batch = n * M * N
-    b = belief.repeat(batch)
-    acts = candidates.to(device, dtype).repeat_interleave(M * N, dim=0)  # (B, T, 2), (i, m, j)
-    goal = goal_feature.to(device, dtype).view(1, -1)
+        noise = draw_noise(model, candidates.shape[1], M, N, generator, belief.d_l.dtype,
+                           belief.d_l.device)
+    out = efe_terms_batch(model, feature, [job._replace(noise=noise)], with_bump)[0]
+    return out if with_bump else out[:2]
+
+
+def _rows(u: torch.Tensor, n: int, m: int, k: int) -> torch.Tensor:
+    """Noise (T, m, k or 1, g) of one job → (T, n·m·k, g) in rollout order (i, m, j): every
+    candidate i gets the same noise (common random numbers), a size-1 axis is shared by all k."""
+    t, g = u.shape[0], u.shape[-1]
+    return u.view(t, 1, m, u.shape[2], g).expand(t, n, m, k, g).reshape(t, n * m * k, g)
+
+
+@torch.no_grad()
+def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True
+                    ) -> list[tuple[torch.Tensor, ...]]:
+    """The EFE terms of several requests (several robots) in one batched rollout.
+
+    Every job keeps its own belief, goal, M × N and noise, so each result equals
+    :func:`efe_terms` of that job alone (up to float rounding of a larger batch). Jobs may
+    differ in T: they are stacked longest first, and at step τ only the rows of the jobs still
+    running (a prefix of the batch) are stepped, so no padded step is computed.
+    Returns, in the order given, (epistemic (n, T), extrinsic (n, T), bump (n, T) or None;
+    None also when not ``with_bump``).
+    """
+    if not jobs:
+        return []
+    for job in jobs:
+        _check_job(model, job)
+    order = sorted(range(len(jobs)), key=lambda i: -jobs[i].candidates.shape[1])
+    first = jobs[order[0]].belief.d_l
+    dtype, device = first.dtype, first.device
+    steps = jobs[order[0]].candidates.shape[1]
+    sizes = [jobs[i].candidates.shape[0] * jobs[i].M * jobs[i].N for i in order]
+    bounds = [0, *torch.tensor(sizes).cumsum(0).tolist()]
+    batch = bounds[-1]
+    gh, gl = _groups(model)
+    # the per-step noise and actions of every row, zero past a job's end (never read there)
+    u_h = torch.zeros(steps, batch, gh, dtype=dtype, device=device)
+    u_prior = torch.zeros(steps, batch, gl, dtype=dtype, device=device)
+    u_post = torch.zeros(steps, batch, gl, dtype=dtype, device=device)
+    acts = torch.zeros(batch, steps, model.cfg.action_dim, dtype=dtype, device=device)
+    goal = torch.empty(batch, jobs[0].goal_feature.numel(), dtype=dtype, device=device)
+    for k, i in enumerate(order):
+        job, lo, hi = jobs[i], bounds[k], bounds[k + 1]
+        n, t = job.candidates.shape[:2]
+        noise = EFENoise(*(x.to(device, dtype) for x in job.noise))
+        u_h[:t, lo:hi] = _rows(noise.h.unsqueeze(2), n, job.M, job.N)  # shared by the N
+        u_prior[:t, lo:hi] = _rows(noise.prior, n, job.M, job.N)
+        u_post[:t, lo:hi] = _rows(noise.post, n, job.M, job.N)
+        acts[lo:hi, :t] = job.candidates.to(device, dtype).repeat_interleave(job.M * job.N, 0)
+        goal[lo:hi] = job.goal_feature.to(device, dtype).view(1, -1)
+    ends = [jobs[i].candidates.shape[1] for i in order]
+    # rows stepped at t: the jobs with T > t, which come first
+    active = [bounds[sum(1 for e in ends if e > t)] for t in range(steps)]
+    b = Belief(*(torch.cat([jobs[i].belief.repeat(s)[f] for i, s in zip(order, sizes,
+                                                                          strict=True)])
+                 for f in range(len(Belief._fields))))
     from_head = model.cfg.extrinsic_source == "head"
-    epistemic = torch.empty(n, steps, dtype=dtype, device=device)
-    extrinsic = torch.empty(n, steps, dtype=dtype, device=device)
     bumps = model.bump_head is not None and with_bump
-    bump = torch.empty(n, steps, dtype=dtype, device=device) if bumps else None
+    per_row = torch.zeros(3 if bumps else 2, batch, steps, dtype=dtype, device=device)
     for t in range(steps):
-        u_h = noise.h[t].view(1, M, 1, gh).expand(n, M, N, gh).reshape(batch, gh)
-        u_prior = noise.prior[t].view(1, M, N, gl).expand(n, M, N, gl).reshape(batch, gl)
-        u_post = noise.post[t].view(1, M, N, gl).expand(n, M, N, gl).reshape(batch, gl)
-        pred, prior_l, _ = model.predict(b, acts[:, t], noise_h=u_h)             # (1)–(4)
-        s_hat = sample_st(prior_l, u_prior)
-        imagined = pred._replace(s_l=s_hat)
+        r = active[t]
+        if r < b.batch:
+            b = b.index(slice(0, r))
+        pred, prior_l, _ = model.predict(b, acts[:r, t], noise_h=u_h[t, :r])     # (1)–(4)
+        imagined = pred._replace(s_l=sample_st(prior_l, u_prior[t, :r]))
         o_hat = model.decode(imagined).clamp(0.0, 1.0)                           # (5)
         post_l = model.posterior(pred, model.encode(o_hat))                      # (6)
-        epistemic[:, t] = kl_categorical(post_l, prior_l).view(n, M * N).mean(1)
+        per_row[0, :r, t] = kl_categorical(post_l, prior_l)
         f_hat = model.feature_head(imagined.features()) if from_head else feature(o_hat)
-        extrinsic[:, t] = feature_mse(f_hat, goal).view(n, M * N).mean(1)
+        per_row[1, :r, t] = feature_mse(f_hat, goal[:r])
         if bumps:
-            bump[:, t] = bump_surprise(model, imagined).view(n, M * N).mean(1)
-        b = pred._replace(s_l=sample_st(post_l, u_post))
-    return (epistemic, extrinsic, bump) if with_bump else (epistemic, extrinsic)
+            per_row[2, :r, t] = bump_surprise(model, imagined)
+        b = pred._replace(s_l=sample_st(post_l, u_post[t, :r]))
+    out: list = [None] * len(jobs)
+    for k, i in enumerate(order):
+        job = jobs[i]
+        n, t = job.candidates.shape[:2]
+        terms = per_row[:, bounds[k]:bounds[k + 1], :t].reshape(-1, n, job.M * job.N, t)
+        terms = terms.mean(2)
+        out[i] = (terms[0], terms[1], terms[2] if bumps else None)
+    return out
