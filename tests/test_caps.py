@@ -161,13 +161,14 @@ def test_world_model_worker_survives_a_reply_it_cannot_build(zenoh_pair):
     worker died and every later EFE timed out. Now it answers reply_err and keeps serving."""
     a, b, _ = zenoh_pair
     engine = _engine()
-    real = engine.efe
+    real = engine.efe_many
 
-    def overflowing(belief, candidates, goal, M, N, seed, prefix=None, with_bump=False):
-        epi, ext, bump = real(belief, candidates, goal, M, N, seed, prefix, with_bump=True)
-        return (epi * np.inf, ext, bump) if seed == 666 else (epi, ext, bump)
+    def overflowing(calls, with_bump=False):
+        out = real(calls, with_bump=True)
+        return [(epi * np.inf, ext, bump) if call.seed == 666 else (epi, ext, bump)
+                for call, (epi, ext, bump) in zip(calls, out, strict=True)]
 
-    engine.efe = overflowing
+    engine.efe_many = overflowing
     svc = WorldModelService(a, engine, ["tb4"], engine.kind).start()
     try:
         wait_alive(b, protocol.key_alive("tb4", "worldmodel", "*"))

@@ -14,17 +14,16 @@ belief's step); the goal's true pose and the trial's room from the goal message'
 exactly as the world-model service does (the same ``Engine``), so its epistemic term is the KL
 of filtering the rendered frames from the belief the real world model would hold.
 
-As in the world-model service, callbacks only enqueue, one worker owns the bound (and its MuJoCo
-rooms), and an EFE query waits until the observation ``min_belief_step`` of its episode has
-arrived; the steps of the request's ``prefix`` the robot has already executed are skipped.
+As in the world-model service (the same loop, ``worker.py``), callbacks only enqueue, one worker
+owns the bound (and its MuJoCo rooms), and an EFE query waits until the observation
+``min_belief_step`` of its episode has arrived; the steps of the request's ``prefix`` the robot has
+already executed are skipped. One robot, one request a pass (the bounds are not batched).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import queue
-import threading
 import time
 
 import numpy as np
@@ -33,20 +32,23 @@ import zenoh
 from aifnav import protocol, transport
 from aifnav.episodes import EpisodeGate
 from aifnav.eval.bounds import BOUNDS, Decision, build_bound
+from services.worldmodel.worker import EfeWorker, Waiting
 
 log = logging.getLogger("aifnav.bound")
 
 MAX_PENDING = 32  # EFE queries waiting (the selector has one)
-WAIT_S = 30.0  # an EFE query waits this long for its observation step
 BRIDGE_TIMEOUT_S = 5.0
 
 
-class BoundService:
+class BoundService(EfeWorker):
+    role = "bound"
+
     def __init__(self, session: zenoh.Session, bound, robot: str = protocol.DEFAULT_ROBOT,
                  engine=None) -> None:
         """``engine`` (``render``): the world model whose belief follows the observations."""
         if bound.needs_belief and engine is None:
             raise ValueError(f"bound {bound.kind!r} needs a world model engine")
+        super().__init__([robot], MAX_PENDING)
         self.session, self.bound, self.robot, self.engine = session, bound, robot, engine
         self.kind = f"bound-{bound.kind}"
         self.gate = EpisodeGate()  # current None: just started
@@ -54,48 +56,28 @@ class BoundService:
         self.belief = engine.initial() if engine is not None else None
         self.goal: protocol.Goal | None = None
         self.goal_feature = None
-        self.pending: list = []  # (deadline, query, request)
-        self.inbox: queue.Queue = queue.Queue()
-        self.stop = threading.Event()
-        self._load = 0
-        self._load_lock = threading.Lock()
         r = robot
         self._decls = [
-            session.declare_subscriber(protocol.key_obs(r), self._enqueue("obs")),
-            session.declare_subscriber(protocol.key_goal(r), self._enqueue("goal")),
-            session.declare_subscriber(protocol.key_episode(r), self._enqueue("episode")),
-            session.declare_queryable(protocol.key_efe(r), self._enqueue("efe")),
+            session.declare_subscriber(protocol.key_obs(r), self.enqueue("obs", r)),
+            session.declare_subscriber(protocol.key_goal(r), self.enqueue("goal", r)),
+            session.declare_subscriber(protocol.key_episode(r), self.enqueue("episode", r)),
+            session.declare_queryable(protocol.key_efe(r), self.enqueue("efe", r)),
             session.declare_queryable(protocol.key_goal(r), self._on_goal_query),
             transport.declare_alive(session, r, "worldmodel", self.kind),
         ]
-        self.thread = threading.Thread(target=self._work, name="bound", daemon=True)
 
     def start(self) -> BoundService:
         goal = transport.recover_goal(self.session, self.robot, timeout=0.5)
         if goal is not None:
-            self.inbox.put(("goal", goal))
+            self.inbox.put(("goal", self.robot, goal))
         self.thread.start()
         log.info("bound %s up for robot %s", self.kind, self.robot)
         return self
 
     def close(self) -> None:
-        self.stop.set()
-        self.inbox.put(None)
-        self.thread.join(timeout=10.0)
+        self.close_worker()
         for d in reversed(self._decls):
             d.undeclare()
-
-    def _enqueue(self, what: str):
-        def put(item) -> None:
-            if what == "efe":
-                with self._load_lock:
-                    if self._load >= MAX_PENDING:
-                        item.reply_err(f"EfeRequest: refused, {self._load} EFE queries already "
-                                       f"wait (cap {MAX_PENDING})".encode())
-                        return
-                    self._load += 1
-            self.inbox.put((what, item))
-        return put
 
     def _on_goal_query(self, query: zenoh.Query) -> None:
         goal = self.goal
@@ -106,28 +88,14 @@ class BoundService:
 
     # ------------------------------------------------------------------ worker
 
-    def _work(self) -> None:
-        while not self.stop.is_set():
-            try:
-                item = self.inbox.get(timeout=0.1)
-            except queue.Empty:
-                item = ()
-            if item is None:
-                break
-            if item:
-                what, obj = item
-                try:
-                    getattr(self, f"_on_{what}")(obj)
-                except Exception as exc:  # noqa: BLE001 - one bad message must not kill it
-                    log.exception("failed to handle %s", what)
-                    if what == "efe":
-                        self._answer_err(obj, f"EfeRequest: bound failed: {exc}")
-            item = obj = None  # hold no query: that would keep its caller's get open
-            self._serve_pending()
+    def finish(self) -> None:
         if hasattr(self.bound, "close"):
             self.bound.close()
 
-    def _on_obs(self, sample: zenoh.Sample) -> None:
+    def _belief_at(self, robot: str) -> tuple[EpisodeGate, int]:
+        return self.gate, self.step
+
+    def _on_obs(self, robot: str, sample: zenoh.Sample) -> None:
         try:
             obs = protocol.decode(protocol.Observation, transport.payload_bytes(sample))
             image = obs.image.to_array("obs.image") if self.engine is not None else None
@@ -143,7 +111,7 @@ class BoundService:
             self.belief = self.engine.observe(self.belief, obs.action, image)
         self.step = obs.step
 
-    def _on_goal(self, sample) -> None:
+    def _on_goal(self, robot: str, sample) -> None:
         try:
             goal = (sample if isinstance(sample, protocol.Goal)
                     else protocol.decode(protocol.Goal, transport.payload_bytes(sample)))
@@ -156,7 +124,7 @@ class BoundService:
         self.goal = goal
         log.info("goal set: %s (truth %s)", goal.name or "(unnamed)", goal.truth)
 
-    def _on_episode(self, sample: zenoh.Sample) -> None:
+    def _on_episode(self, robot: str, sample: zenoh.Sample) -> None:
         try:
             ep = protocol.decode(protocol.Episode, transport.payload_bytes(sample))
         except protocol.ProtocolError as exc:
@@ -167,60 +135,28 @@ class BoundService:
             if self.engine is not None:
                 self.belief = self.engine.initial()
 
-    def _on_efe(self, query: zenoh.Query) -> None:
+    def _on_efe(self, robot: str, query: zenoh.Query) -> None:
         try:
             req = protocol.decode(protocol.EfeRequest, transport.payload_bytes(query))
         except protocol.ProtocolError as exc:
-            self._answer_err(query, str(exc))
+            self.refuse(robot, query, str(exc))
             return
-        self.pending.append((time.monotonic() + WAIT_S, query, req))
+        self.wait(robot, Waiting(query, req))
 
-    def _answer_err(self, query, why: str) -> None:
-        try:
-            query.reply_err(why.encode())
-            query.drop()
-        except Exception:  # noqa: BLE001 - the query may be gone already
-            log.exception("could not answer an EFE query")
-        finally:
-            with self._load_lock:
-                self._load -= 1
-
-    def _serve_pending(self) -> None:
-        """Answer the queries whose observation step has arrived (at once when just started, as
-        the world model does: in lockstep nothing would come until a plan runs)."""
-        keep = []
-        for deadline, query, req in self.pending:
-            if req.episode is not None and req.episode in self.gate.retired:
-                # its trial is over: waiting out the deadline would only hold up the next one
-                self._answer_err(query, f"EfeRequest.episode: episode {req.episode} is over "
-                                        f"(now {self.gate.current})")
-                continue
-            fresh = self.gate.current is None
-            same = req.episode is None or req.episode == self.gate.current
-            if not fresh and not (same and self.step >= req.min_belief_step):
-                if time.monotonic() < deadline:
-                    keep.append((deadline, query, req))
-                else:
-                    self._answer_err(query, f"EfeRequest.min_belief_step: step "
-                                     f"{req.min_belief_step} of episode {req.episode} never "
-                                     f"reached (at step {self.step} of {self.gate.current})")
-                continue
+    def serve(self, batch: list[tuple[str, Waiting]]) -> None:
+        for robot, w in batch:
             t0 = time.perf_counter()
             try:
-                epistemic, extrinsic = self.bound.score(self._decision(req))
+                epistemic, extrinsic = self.bound.score(self._decision(w.request))
                 reply = protocol.EfeReply(epistemic=epistemic, extrinsic=extrinsic,
                                           world_model=self.kind, belief_step=self.step,
                                           infer_ms=(time.perf_counter() - t0) * 1e3)
-                query.reply(query.key_expr, reply.encode())
-                query.drop()
             except Exception as exc:  # noqa: BLE001 - answered, never left to time out
                 log.exception("bound failed")
-                self._answer_err(query, f"EfeRequest: bound {self.kind} failed: "
-                                        f"{type(exc).__name__}: {str(exc)[:300]}")
+                self.refuse(robot, w, f"EfeRequest: bound {self.kind} failed: "
+                                      f"{type(exc).__name__}: {str(exc)[:300]}")
                 continue
-            with self._load_lock:
-                self._load -= 1
-        self.pending = keep
+            self.answer(robot, w, reply)
 
     def _decision(self, req: protocol.EfeRequest) -> Decision:
         """The request with the sim's truth at the belief's step beside it."""

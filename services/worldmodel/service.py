@@ -5,11 +5,12 @@ Per robot id it keeps the MTRSSM posterior up to date from ``aif/<robot>/obs`` (
 ``aif/<robot>/goal``, and answers ``aif/<robot>/worldmodel/efe`` with the per-step epistemic and
 extrinsic terms of each candidate and ``infer_ms``.
 
-Zenoh callbacks only enqueue; one worker thread owns the model, so observations are folded in
-order and an EFE query that asks for a belief at step ``min_belief_step`` waits (without blocking
-anything) until that observation has been folded in. At most ``MAX_PENDING`` EFE queries wait per
-robot; more are refused at once with ``reply_err`` naming the cap. The worker survives any
-exception: it is logged and answered as ``reply_err`` to the query it came from.
+One service serves a fleet (``--robot`` repeated): the EFE requests of several robots that are
+ready together are answered by one batched rollout (``Engine.efe_many``), each robot getting the
+numbers it would get alone; at most one request per robot a pass, oldest first, at most
+``--max-batch`` a pass, at most ``MAX_PENDING`` waiting per robot (more are refused with
+``reply_err`` naming the cap). The loop, the fairness and the bound: ``worker.py``. ``infer_ms`` is
+the time of the pass that answered the request.
 
 It holds the goal message too and answers it on ``goal`` (beside the selector), and asks for it
 when it starts, so a restart of either one loses no goal.
@@ -19,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import queue
-import threading
 import time
 from dataclasses import dataclass, field
 
@@ -28,8 +27,9 @@ import zenoh
 
 from aifnav import protocol, transport
 from aifnav.episodes import EpisodeGate
-from aifnav.models.worldmodel.engine import Engine
+from aifnav.models.worldmodel.engine import EfeCall, Engine
 from aifnav.models.worldmodel.registry import WORLD_MODELS
+from services.worldmodel.worker import EfeWorker, Waiting
 
 log = logging.getLogger("aifnav.worldmodel")
 
@@ -42,33 +42,35 @@ class RobotState:
     goal_feature: object = None  # (D,) tensor
     goal_name: str = ""
     goal: object = None  # the protocol.Goal it came from (answered on ``goal``)
-    pending: list = field(default_factory=list)  # (deadline, query, request, goal image)
 
 
 MAX_PENDING = 32  # EFE queries waiting per robot (the selector has one, CEM one at a time)
+MAX_BATCH = 8  # requests (robots) in one batched rollout
+# rollouts (candidates × M × N) in one pass: 8 robots at the paper's 8 × 5 × 5, so a pass of the
+# paper preset stays ~ 1,600 images a step (decoder activations ~ 0.5 GB at 60×80)
+MAX_ROLLOUTS = 1600
 
 
-class WorldModelService:
-    def __init__(self, session: zenoh.Session, engine, robots: list[str], kind: str) -> None:
+class WorldModelService(EfeWorker):
+    role = "world model"
+
+    def __init__(self, session: zenoh.Session, engine, robots: list[str], kind: str,
+                 max_batch: int = MAX_BATCH, max_rollouts: int = MAX_ROLLOUTS) -> None:
+        super().__init__(robots, MAX_PENDING, max_batch, max_rollouts)
         self.session = session
         self.engine = engine
-        self.kind = kind
+        self.model_kind = kind
         self.robots = {r: RobotState(belief=engine.initial()) for r in robots}
-        self.inbox: queue.Queue = queue.Queue()
-        self._load_lock = threading.Lock()
-        self._efe_load = dict.fromkeys(robots, 0)  # EFE queries queued or pending, per robot
-        self.stop = threading.Event()
         self._decls = []
         for r in robots:
             self._decls += [
-                session.declare_subscriber(protocol.key_obs(r), self._enqueue("obs", r)),
-                session.declare_subscriber(protocol.key_goal(r), self._enqueue("goal", r)),
-                session.declare_subscriber(protocol.key_episode(r), self._enqueue("episode", r)),
-                session.declare_queryable(protocol.key_efe(r), self._enqueue("efe", r)),
+                session.declare_subscriber(protocol.key_obs(r), self.enqueue("obs", r)),
+                session.declare_subscriber(protocol.key_goal(r), self.enqueue("goal", r)),
+                session.declare_subscriber(protocol.key_episode(r), self.enqueue("episode", r)),
+                session.declare_queryable(protocol.key_efe(r), self.enqueue("efe", r)),
                 session.declare_queryable(protocol.key_goal(r), self._goal_query(r)),
                 transport.declare_alive(session, r, "worldmodel", kind),
             ]
-        self.thread = threading.Thread(target=self._work, name="worldmodel", daemon=True)
 
     def start(self) -> WorldModelService:
         for r in self.robots:  # a restarted world model takes the goal from who holds it
@@ -76,29 +78,14 @@ class WorldModelService:
             if goal is not None:
                 self.inbox.put(("goal", r, goal))
         self.thread.start()
-        log.info("world model %s up for robots %s on %s", self.kind, list(self.robots),
-                 self.engine.device)
+        log.info("world model %s up for robots %s on %s (batches of up to %d)", self.model_kind,
+                 list(self.robots), self.engine.device, self.max_batch)
         return self
 
     def close(self) -> None:
-        self.stop.set()
-        self.inbox.put(None)
-        self.thread.join(timeout=10.0)
+        self.close_worker()
         for d in reversed(self._decls):
             d.undeclare()
-
-    def _enqueue(self, what: str, robot: str):
-        def put(item) -> None:
-            if what == "efe":
-                with self._load_lock:
-                    load = self._efe_load[robot]
-                    if load >= MAX_PENDING:
-                        item.reply_err(f"EfeRequest: refused, {load} EFE queries already wait "
-                                       f"for robot {robot} (cap {MAX_PENDING})".encode())
-                        return
-                    self._efe_load[robot] = load + 1
-            self.inbox.put((what, robot, item))
-        return put
 
     def _goal_query(self, robot: str):
         def answer(query: zenoh.Query) -> None:
@@ -109,52 +96,14 @@ class WorldModelService:
                 query.reply(query.key_expr, goal.encode())
         return answer
 
-    def _done_efe(self, robot: str) -> None:
-        with self._load_lock:
-            self._efe_load[robot] -= 1
-
     # ------------------------------------------------------------------ worker
 
-    def _work(self) -> None:
-        while not self.stop.is_set():
-            try:
-                item = self.inbox.get(timeout=0.1)
-            except queue.Empty:
-                item = ()
-            if item is None:
-                break
-            if item:
-                self._handle(*item)
-            item = None  # not holding on to a query: that would keep its caller's get open
-            for robot, state in self.robots.items():
-                try:
-                    self._serve_pending(robot, state)
-                except Exception:  # noqa: BLE001 - _serve_pending answers each query itself
-                    log.exception("serving pending EFE queries failed")
+    def _belief_at(self, robot: str) -> tuple[EpisodeGate, int]:
+        state = self.robots[robot]
+        return state.gate, state.step
 
-    def _handle(self, what: str, robot: str, obj) -> None:
-        try:
-            getattr(self, f"_on_{what}")(self.robots[robot], obj)
-        except Exception as exc:  # noqa: BLE001 - one bad message must not kill the service
-            log.exception("failed to handle %s for %s", what, robot)
-            if what == "efe":
-                self._fail(robot, obj, exc)
-
-    def _fail(self, robot: str, query, exc: Exception) -> None:
-        """Answer ``query`` with the exception that befell it (it must not simply time out)."""
-        self._refuse(robot, query, f"EfeRequest: world model failed: {type(exc).__name__}: "
-                                   f"{str(exc)[:300]}")
-
-    def _refuse(self, robot: str, query, why: str) -> None:
-        try:
-            query.reply_err(why.encode())
-            query.drop()
-        except Exception:  # noqa: BLE001 - the query may be gone already
-            log.exception("could not answer an EFE query")
-        finally:
-            self._done_efe(robot)
-
-    def _on_obs(self, state: RobotState, sample: zenoh.Sample) -> None:
+    def _on_obs(self, robot: str, sample: zenoh.Sample) -> None:
+        state = self.robots[robot]
         try:
             obs = protocol.decode(protocol.Observation, transport.payload_bytes(sample))
             image = obs.image.to_array("obs.image")
@@ -172,7 +121,8 @@ class WorldModelService:
         state.belief = self.engine.observe(state.belief, obs.action, image)
         state.step = obs.step
 
-    def _on_goal(self, state: RobotState, sample) -> None:
+    def _on_goal(self, robot: str, sample) -> None:
+        state = self.robots[robot]
         try:
             goal = (sample if isinstance(sample, protocol.Goal)
                     else protocol.decode(protocol.Goal, transport.payload_bytes(sample)))
@@ -182,9 +132,10 @@ class WorldModelService:
             return
         state.goal_feature, state.goal_name = self.engine.feature(image), goal.name
         state.goal = goal
-        log.info("goal set: %s", goal.name or "(unnamed)")
+        log.info("goal set for %s: %s", robot, goal.name or "(unnamed)")
 
-    def _on_episode(self, state: RobotState, sample: zenoh.Sample) -> None:
+    def _on_episode(self, robot: str, sample: zenoh.Sample) -> None:
+        state = self.robots[robot]
         try:
             ep = protocol.decode(protocol.Episode, transport.payload_bytes(sample))
         except protocol.ProtocolError as exc:
@@ -193,63 +144,63 @@ class WorldModelService:
         if state.gate.on_episode(ep.episode):
             state.belief, state.step = self.engine.initial(), -1
 
-    def _on_efe(self, state: RobotState, query: zenoh.Query) -> None:
-        robot = next(r for r, s in self.robots.items() if s is state)
+    def _on_efe(self, robot: str, query: zenoh.Query) -> None:
         try:
             req = protocol.decode(protocol.EfeRequest, transport.payload_bytes(query))
             goal = None if req.goal is None else req.goal.to_array("goal.image")
         except protocol.ProtocolError as exc:
-            self._refuse(robot, query, str(exc))
+            self.refuse(robot, query, str(exc))
             return
-        if goal is None and state.goal_feature is None:
-            self._refuse(robot, query, "EfeRequest.goal: none given and no goal set on this robot")
+        if goal is None and self.robots[robot].goal_feature is None:
+            self.refuse(robot, query, "EfeRequest.goal: none given and no goal set on this robot")
             return
-        state.pending.append((time.monotonic() + 30.0, query, req, goal))
+        self.wait(robot, Waiting(query, req, goal))
 
-    def _serve_pending(self, robot: str, state: RobotState) -> None:
-        """Answer the queries whose belief is ready.
+    def _call(self, robot: str, w: Waiting) -> EfeCall:
+        """A ready request → the engine's call, from the robot's belief now."""
+        state, req = self.robots[robot], w.request
+        goal_feature = state.goal_feature if w.goal is None else self.engine.feature(w.goal)
+        prefix = req.prefix
+        if prefix is not None:  # the belief may already hold some of its steps
+            prefix = prefix[max(0, state.step - req.min_belief_step):]
+        return EfeCall(state.belief, req.candidates, goal_feature, req.M, req.N, req.seed, prefix)
 
-        A query waits until the belief holds its episode's observation ``min_belief_step``; the
-        episode message or that observation may still be in flight. A service that has just
-        started (episode unknown) answers at once from the prior: in lockstep no observation
-        would come until a plan runs, and the next observations then fold into the belief.
-        """
-        keep = []
-        for deadline, query, req, goal in state.pending:
-            fresh = state.gate.current is None
-            same = req.episode is None or req.episode == state.gate.current
-            if not fresh and not (same and state.step >= req.min_belief_step):
-                if time.monotonic() < deadline:
-                    keep.append((deadline, query, req, goal))
-                else:
-                    self._refuse(robot, query, f"EfeRequest.min_belief_step: step "
-                                 f"{req.min_belief_step} of episode {req.episode} never reached "
-                                 f"(belief at step {state.step} of episode {state.gate.current})")
-                continue
-            t0 = time.perf_counter()
+    def serve(self, batch: list[tuple[str, Waiting]]) -> None:
+        """One batched rollout for the batch; a batch that fails is served one by one, so a bad
+        request (e.g. a T_F the model cannot take) fails alone."""
+        t0 = time.perf_counter()
+        calls = []
+        for robot, w in batch:
             try:
-                goal_feature = state.goal_feature if goal is None else self.engine.feature(goal)
-                prefix = req.prefix
-                if prefix is not None:  # the belief may already hold some of its steps
-                    prefix = prefix[max(0, state.step - req.min_belief_step):]
-                epistemic, extrinsic, bump = self.engine.efe(
-                    state.belief, req.candidates, goal_feature, req.M, req.N, req.seed, prefix,
-                    with_bump=True)
+                calls.append((robot, w, self._call(robot, w)))
+            except Exception as exc:  # noqa: BLE001 - answered, never left to time out
+                log.exception("EFE request of %s failed", robot)
+                self.fail(robot, w, exc)
+        try:
+            results = self.engine.efe_many([c for _, _, c in calls], with_bump=True)
+        except Exception:  # noqa: BLE001
+            if len(calls) == 1:
+                raise
+            log.warning("a batch of %d failed; serving them one by one", len(calls))
+            for robot, w, _ in calls:
+                try:
+                    self.serve([(robot, w)])
+                except Exception as exc:  # noqa: BLE001 - this one fails alone
+                    log.exception("EFE failed")
+                    self.fail(robot, w, exc)
+            return
+        ms = (time.perf_counter() - t0) * 1e3
+        for (robot, w, _), (epistemic, extrinsic, bump) in zip(calls, results, strict=True):
+            try:  # e.g. terms that overflowed: that request fails, the others are answered
                 reply = protocol.EfeReply(epistemic=epistemic, extrinsic=extrinsic, bump=bump,
-                                          world_model=self.kind, belief_step=state.step,
-                                          infer_ms=(time.perf_counter() - t0) * 1e3)
-                query.reply(query.key_expr, reply.encode())
-                # finalize now: a reference left in a traceback or a loop variable would hold the
-                # caller's get open until its timeout
-                query.drop()
-            except Exception as exc:  # noqa: BLE001 - e.g. a T_F the model cannot take
-                log.exception("EFE failed")
-                self._fail(robot, query, exc)
+                                          world_model=self.model_kind,
+                                          belief_step=self.robots[robot].step, infer_ms=ms)
+            except Exception as exc:  # noqa: BLE001
+                self.fail(robot, w, exc)
                 continue
-            self._done_efe(robot)
-            log.debug("EFE of %d candidates × %d × %d in %.0f ms", len(req.candidates), req.M,
-                      req.N, reply.infer_ms)
-        state.pending = keep
+            self.answer(robot, w, reply)
+        log.debug("EFE of %d robots (%d candidates) in %.0f ms", len(calls),
+                  sum(len(c.candidates) for _, _, c in calls), ms)
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -260,6 +211,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", action="append", default=None,
                         help="robot id to serve (repeatable; default tb4)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
+    parser.add_argument("--max-batch", type=int, default=MAX_BATCH,
+                        help="EFE requests (one per robot) answered by one batched rollout")
     transport.add_zenoh_args(parser)
 
 
@@ -270,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
     stop = transport.StopFlag().install()
     with transport.open_session(transport.config_from_args(args)) as session:
         service = WorldModelService(session, engine, args.robot or [protocol.DEFAULT_ROBOT],
-                                    engine.kind).start()
+                                    engine.kind, max_batch=args.max_batch).start()
         transport.serve_until(stop, [service.thread])
         service.close()
     return 0

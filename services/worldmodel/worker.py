@@ -1,0 +1,246 @@
+"""The worker loop the world-model service and the bounds' stand-in (``scorer.py``) share.
+
+Zenoh callbacks only enqueue; one worker thread owns the model, so observations are folded in
+order, and an EFE query that asks for a belief at step ``min_belief_step`` waits (without
+blocking anything) until that observation has been folded in.
+
+Fleet (issue 12): the worker drains everything that has arrived before it serves, so the EFE
+requests of several robots that arrive together are answered by one batched forward pass
+(:meth:`EfeWorker.take_ready`, :meth:`EfeWorker.serve`). Fair under load: a pass takes at most one
+request per robot, the oldest ready one, and robots in the order their requests arrived (oldest
+first), up to ``max_batch``; the rest wait for the next pass, which starts at once. Bounded: at
+most ``max_pending`` queries wait per robot; more are refused at once with ``reply_err`` naming
+the cap. Refused, not replaced: a query is a promise to one caller (the selector, or CEM's
+scorer, each one at a time), so a full queue means a flood, and answering the flood's newest
+with a clear error wastes no compute and leaves every waiting caller its answer; replacing an
+older query would fail a caller that is still waiting. A cap per robot keeps one robot's flood
+from taking the others' places.
+
+The worker survives any exception: it is logged and answered as ``reply_err`` to the query it
+came from.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+from aifnav import protocol
+from aifnav.episodes import EpisodeGate
+
+log = logging.getLogger("aifnav.worker")
+
+WAIT_S = 30.0  # an EFE query waits this long for its observation step
+
+
+@dataclass
+class Waiting:
+    """An EFE query waiting for its belief."""
+
+    query: object  # zenoh.Query
+    request: protocol.EfeRequest
+    goal: object = None  # the request's goal image (H, W, 3), if it brought one
+    arrived: float = field(default_factory=time.monotonic)
+
+    @property
+    def deadline(self) -> float:
+        return self.arrived + WAIT_S
+
+
+def _take(query):
+    """The zenoh.Query to answer: a Waiting's, taken from it so it is answered only once."""
+    if isinstance(query, Waiting):
+        waiting = query
+        query, waiting.query = waiting.query, None
+    return query
+
+
+def verdict(gate: EpisodeGate, step: int, req: protocol.EfeRequest) -> str | None:
+    """None when the belief (at observation ``step`` of ``gate``'s episode) can answer ``req``,
+    "wait" while its observation may still come, else why it never will.
+
+    A service that has just started (episode unknown) answers at once from the prior: in
+    lockstep no observation would come until a plan runs.
+    """
+    if req.episode is not None and req.episode in gate.retired:
+        # its trial is over: waiting out the deadline would only hold up the next one
+        return f"EfeRequest.episode: episode {req.episode} is over (now {gate.current})"
+    if gate.current is None:
+        return None
+    same = req.episode is None or req.episode == gate.current
+    return None if same and step >= req.min_belief_step else "wait"
+
+
+class EfeWorker:
+    """Inbox, worker thread, per-robot bounded waiting lists and the fair batch picker.
+
+    A subclass defines ``_on_<what>(robot, obj)`` for what it subscribes to (``efe`` puts a
+    :class:`Waiting` with :meth:`wait`), ``_belief_at(robot) -> (gate, step)`` and
+    ``serve(batch)``, which answers a batch with :meth:`answer` / :meth:`refuse`."""
+
+    role = "worker"  # in error messages ("EfeRequest: world model failed: ...")
+
+    def __init__(self, robots: list[str], max_pending: int, max_batch: int = 1,
+                 max_rollouts: int = 0) -> None:
+        """``max_rollouts``: a pass takes no more requests once their candidates × M × N reach
+        this (0: no such cap); the first request of a pass is always taken."""
+        self.max_pending, self.max_batch, self.max_rollouts = max_pending, max_batch, max_rollouts
+        self.inbox: queue.Queue = queue.Queue()
+        self.stop = threading.Event()
+        self.pending: dict[str, list[Waiting]] = {r: [] for r in robots}
+        self._load = dict.fromkeys(robots, 0)  # EFE queries queued or waiting, per robot
+        self._load_lock = threading.Lock()
+        self.thread = threading.Thread(target=self._work, name=self.role, daemon=True)
+
+    # ------------------------------------------------------------------ callbacks
+
+    def enqueue(self, what: str, robot: str):
+        """The Zenoh callback for ``what`` of ``robot``: counts EFE queries against the cap."""
+        def put(item) -> None:
+            if what == "efe":
+                with self._load_lock:
+                    load = self._load[robot]
+                    if load >= self.max_pending:
+                        item.reply_err(f"EfeRequest: refused, {load} EFE queries already wait "
+                                       f"for robot {robot} (cap {self.max_pending})".encode())
+                        return
+                    self._load[robot] = load + 1
+            self.inbox.put((what, robot, item))
+        return put
+
+    def close_worker(self) -> None:
+        self.stop.set()
+        self.inbox.put(None)
+        self.thread.join(timeout=10.0)
+
+    # ------------------------------------------------------------------ answers
+
+    def wait(self, robot: str, waiting: Waiting) -> None:
+        self.pending[robot].append(waiting)
+
+    def answer(self, robot: str, query, reply: protocol.Message) -> None:
+        """Reply to ``query`` (a zenoh.Query, or a :class:`Waiting`, which is answered once)."""
+        query = _take(query)
+        if query is None:
+            return
+        try:
+            query.reply(query.key_expr, reply.encode())
+            # finalize now: a reference left in a traceback or a loop variable would hold the
+            # caller's get open until its timeout
+            query.drop()
+        finally:
+            self._done(robot)
+
+    def refuse(self, robot: str, query, why: str) -> None:
+        """``reply_err`` to ``query`` (a zenoh.Query, or a :class:`Waiting`, answered once)."""
+        query = _take(query)
+        if query is None:
+            return
+        try:
+            query.reply_err(why.encode())
+            query.drop()
+        except Exception:  # noqa: BLE001 - the query may be gone already
+            log.exception("could not answer an EFE query")
+        finally:
+            self._done(robot)
+
+    def fail(self, robot: str, query, exc: Exception) -> None:
+        """Answer ``query`` with the exception that befell it (it must not simply time out)."""
+        self.refuse(robot, query, f"EfeRequest: {self.role} failed: {type(exc).__name__}: "
+                                  f"{str(exc)[:300]}")
+
+    def _done(self, robot: str) -> None:
+        with self._load_lock:
+            self._load[robot] -= 1
+
+    # ------------------------------------------------------------------ the loop
+
+    def _work(self) -> None:
+        busy = False  # requests were ready last pass: more may be, so do not block
+        while not self.stop.is_set():
+            try:
+                item = self.inbox.get(timeout=0.0 if busy else 0.1)
+            except queue.Empty:
+                item = ()
+            while item:  # everything that has arrived, so requests that came together batch
+                self._handle(*item)
+                try:
+                    item = self.inbox.get_nowait()
+                except queue.Empty:
+                    item = ()
+            if item is None:
+                break
+            batch = self.take_ready()
+            busy = bool(batch)
+            if batch:
+                try:
+                    self.serve(batch)
+                except Exception as exc:  # noqa: BLE001 - serve answers what it can itself
+                    log.exception("serving EFE queries failed")
+                    for robot, w in batch:
+                        self.fail(robot, w, exc)  # those not answered yet
+            batch = None  # hold no query: that would keep its caller's get open
+        self.finish()
+
+    def finish(self) -> None:
+        """Called once on the worker thread when it stops."""
+
+    def _handle(self, what: str, robot: str, obj) -> None:
+        try:
+            getattr(self, f"_on_{what}")(robot, obj)
+        except Exception as exc:  # noqa: BLE001 - one bad message must not kill the service
+            log.exception("failed to handle %s for %s", what, robot)
+            if what == "efe":
+                self.fail(robot, obj, exc)
+
+    def take_ready(self) -> list[tuple[str, Waiting]]:
+        """This pass's batch: per robot its oldest ready request (one slot per robot), robots
+        oldest request first, up to ``max_batch`` requests and ``max_rollouts`` rollouts; expired
+        and hopeless requests are refused on the way."""
+        now = time.monotonic()
+        heads = []
+        for robot, waiting in self.pending.items():
+            if not waiting:
+                continue
+            gate, step = self._belief_at(robot)
+            keep, head = [], None
+            for w in waiting:
+                why = verdict(gate, step, w.request)
+                if why is None and head is None:
+                    head = w
+                elif why is None or (why == "wait" and now < w.deadline):
+                    keep.append(w)
+                elif why == "wait":
+                    self.refuse(robot, w, f"EfeRequest.min_belief_step: step "
+                                f"{w.request.min_belief_step} of episode {w.request.episode} "
+                                f"never reached (belief at step {step} of episode "
+                                f"{gate.current})")
+                else:
+                    self.refuse(robot, w, why)
+            self.pending[robot] = keep
+            if head is not None:
+                heads.append((robot, head))
+        heads.sort(key=lambda rw: rw[1].arrived)
+        batch, rollouts = [], 0
+        for robot, w in heads:
+            r = w.request
+            size = len(r.candidates) * r.M * r.N
+            full = len(batch) >= self.max_batch or (
+                self.max_rollouts and batch and rollouts + size > self.max_rollouts)
+            if full:  # back to the front of its robot's list: still its oldest
+                self.pending[robot].insert(0, w)
+            else:
+                batch.append((robot, w))
+                rollouts += size
+        return batch
+
+    # ------------------------------------------------------------------ subclass
+
+    def _belief_at(self, robot: str) -> tuple[EpisodeGate, int]:
+        raise NotImplementedError
+
+    def serve(self, batch: list[tuple[str, Waiting]]) -> None:
+        raise NotImplementedError

@@ -1,0 +1,159 @@
+"""One world-model service and one policy service serving a fleet over real Zenoh (issue 12):
+requests of several robots that arrive together go into one batched pass, each robot gets the
+numbers it would get alone, one robot's flood does not starve the others, and a bad request
+fails alone."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import wait_alive
+from worldmodel_util import tiny_engine
+
+from aifnav import protocol, transport
+from services.worldmodel.service import WorldModelService
+
+BLOCK = zenoh.CongestionControl.BLOCK
+ROBOTS = ["r0", "r1", "r2"]
+
+
+def _rgb(v):
+    return np.random.default_rng(v).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+
+
+def _obs(robot, step):
+    return protocol.Observation(robot=robot, episode=1, step=step, stamp=0.0,
+                                image=protocol.Image.from_array(_rgb(100 * step + len(robot)
+                                                                     + ord(robot[-1])), "png"),
+                                odom=protocol.Pose2D(x=0, y=0, yaw=0),
+                                action=(0.1, -0.1 * step) if step else (0.0, 0.0))
+
+
+def _request(k: int, **kw) -> protocol.EfeRequest:
+    """Robot k's request: its own candidates, seed and M × N."""
+    rng = np.random.default_rng(k)
+    return protocol.EfeRequest(candidates=rng.uniform(-0.1, 0.3, (2 + k, 8, 2)).astype(np.float32),
+                               M=1 + k % 2, N=2, seed=10 + k, episode=1, **kw)
+
+
+class Recording:
+    """Wraps ``engine.efe_many``: records which robots' calls each pass held; the first pass
+    takes ``hold_s`` (a slow model), so requests sent meanwhile arrive together."""
+
+    def __init__(self, engine, hold_s: float = 0.0) -> None:
+        self.real, self.hold_s, self.passes = engine.efe_many, hold_s, []
+        engine.efe_many = self
+
+    def __call__(self, calls, with_bump=False):
+        self.passes.append([len(c.candidates) for c in calls])
+        if len(self.passes) == 1:
+            time.sleep(self.hold_s)
+        return self.real(calls, with_bump=with_bump)
+
+
+@pytest.fixture
+def fleet(zenoh_pair):
+    a, b, _ = zenoh_pair
+    engine = tiny_engine()
+    svc = WorldModelService(a, engine, ROBOTS + ["r3"], engine.kind, max_batch=3).start()
+    wait_alive(b, protocol.key_alive("r3", "worldmodel", "*"))
+    for r in ROBOTS + ["r3"]:
+        b.put(protocol.key_goal(r), protocol.Goal(image=protocol.Image.from_array(
+            _rgb(ord(r[-1])), "png")).encode())
+        b.put(protocol.key_episode(r), protocol.Episode(episode=1).encode())
+        for step in range(3):
+            b.put(protocol.key_obs(r), _obs(r, step).encode(), congestion_control=BLOCK)
+    yield svc, engine, b
+    svc.close()
+
+
+def _ask(b, robot, req, out, timeout=20.0):
+    """Send now, collect the reply (or the error text) into ``out[robot]`` on a thread."""
+    handle = b.get(protocol.key_efe(robot), payload=req.encode(), timeout=timeout,
+                   consolidation=zenoh.ConsolidationMode.NONE)
+
+    def collect():
+        for reply in handle:
+            out.setdefault(robot, []).append(
+                protocol.decode(protocol.EfeReply, reply.ok.payload.to_bytes())
+                if reply.ok is not None else reply.err.payload.to_bytes().decode())
+    t = threading.Thread(target=collect)
+    t.start()
+    return t
+
+
+def test_efe_requests_that_arrive_together_are_one_batch_and_equal_each_robot_alone(fleet):
+    svc, engine, b = fleet
+    # the first pass (r3 alone) is slow; r0–r2 ask meanwhile and are answered by one pass
+    rec = Recording(engine, hold_s=1.0)
+    got: dict = {}
+    threads = [_ask(b, "r3", _request(3, min_belief_step=2), got)]
+    time.sleep(0.3)
+    threads += [_ask(b, r, _request(k, min_belief_step=2), got) for k, r in enumerate(ROBOTS)]
+    for t in threads:
+        t.join(30)
+    assert rec.passes == [[5], [2, 3, 4]], rec.passes
+    for k, r in enumerate(ROBOTS):
+        (reply,) = got[r]
+        req = _request(k)
+        assert reply.belief_step == 2 and reply.epistemic.shape == (2 + k, 8)
+        state = svc.robots[r]
+        alone = engine.efe(state.belief, req.candidates, state.goal_feature, req.M, req.N,
+                           req.seed)
+        np.testing.assert_allclose(reply.epistemic, alone[0], rtol=1e-4, atol=1e-5)
+        # an untrained f: extrinsic terms ~1e-8, so relative only
+        np.testing.assert_allclose(reply.extrinsic, alone[1], rtol=1e-3, atol=0)
+    # the robots' answers differ: each was imagined from its own belief
+    assert not np.allclose(got["r0"][0].extrinsic[:2], got["r1"][0].extrinsic[:2], rtol=1e-3,
+                           atol=0)
+
+
+def test_a_flooding_robot_takes_one_slot_a_pass_and_starves_nobody(fleet):
+    svc, engine, b = fleet
+    rec = Recording(engine, hold_s=1.0)
+    got: dict = {}
+    threads = [_ask(b, "r0", _request(0), got)]  # holds the worker for a second
+    time.sleep(0.3)
+    threads += [_ask(b, "r0", _request(0), got) for _ in range(6)]  # r0 floods
+    time.sleep(0.2)
+    threads += [_ask(b, "r1", _request(1), got), _ask(b, "r2", _request(2), got)]
+    for t in threads:
+        t.join(30)
+    assert len(got["r0"]) == 7 and len(got["r1"]) == len(got["r2"]) == 1
+    # pass 2 serves r0's oldest waiting request beside r1 and r2, not r0's whole backlog first
+    assert rec.passes[1] == [2, 3, 4], rec.passes
+    assert all(p == [2] for p in rec.passes[2:]) and len(rec.passes) == 7
+
+
+def test_a_bad_request_in_a_batch_fails_alone_and_the_service_keeps_serving(fleet):
+    svc, engine, b = fleet
+    rec = Recording(engine, hold_s=1.0)
+    real = rec.real
+
+    def fussy(calls, with_bump=False):
+        if any(c.seed == 666 for c in calls):
+            raise ValueError("this T_F is too long for the model (a stand-in failure)")
+        return real(calls, with_bump=with_bump)
+
+    rec.real = fussy
+    got: dict = {}
+    threads = [_ask(b, "r3", _request(3), got)]
+    time.sleep(0.3)
+    bad = _request(1).model_copy(update={"seed": 666})
+    threads += [_ask(b, "r0", _request(0), got), _ask(b, "r1", bad, got),
+                _ask(b, "r2", _request(2), got)]
+    for t in threads:
+        t.join(30)
+    assert isinstance(got["r0"][0], protocol.EfeReply) and isinstance(got["r2"][0],
+                                                                      protocol.EfeReply)
+    assert "world model failed: ValueError: this T_F is too long" in got["r1"][0]
+    assert transport.request(b, protocol.key_efe("r1"), _request(1), protocol.EfeReply,
+                             10.0).epistemic.shape == (3, 8)
+    deadline = time.monotonic() + 5.0  # the count drops just after the reply has gone
+    while any(svc._load.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert svc.thread.is_alive() and not any(svc._load.values()), svc._load
