@@ -214,13 +214,13 @@ def test_policy_queue_is_bounded_and_the_next_request_is_served_promptly(zenoh_p
     a, b, _ = zenoh_pair
     policy = POLICIES["gsp"](model_config("gsp", "tiny"))
     slow = threading.Event()
-    real = policy.propose
+    real = policy.propose_batch
 
-    def propose(*args, **kw):
-        slow.wait(0.05)  # a model that takes a while per request
-        return real(*args, **kw)
+    def propose_batch(calls):
+        slow.wait(0.05)  # a model that takes a while per pass
+        return real(calls)
 
-    policy.propose = propose
+    policy.propose_batch = propose_batch
     with serving(a, "tb4", policy):
         wait_alive(b, protocol.key_alive("tb4", "policy", "*"))
         req = propose_request(num_candidates=2).encode()

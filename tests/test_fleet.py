@@ -10,11 +10,15 @@ import time
 
 import numpy as np
 import pytest
+import torch
 import zenoh
 from conftest import wait_alive
+from policy_util import serving
 from worldmodel_util import tiny_engine
 
 from aifnav import protocol, transport
+from aifnav.models.policy.config import model_config
+from aifnav.models.policy.registry import POLICIES
 from services.worldmodel.service import WorldModelService
 
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -157,3 +161,56 @@ def test_a_bad_request_in_a_batch_fails_alone_and_the_service_keeps_serving(flee
     while any(svc._load.values()) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert svc.thread.is_alive() and not any(svc._load.values()), svc._load
+
+
+def test_policy_serves_a_fleet_in_one_batched_pass_equal_to_each_robot_alone(zenoh_pair):
+
+    a, b, _ = zenoh_pair
+    torch.manual_seed(0)
+    policy = POLICIES["diffusion"](model_config("diffusion", "tiny")).eval()
+    real, passes = policy.propose_batch, []
+
+    def recording(calls):
+        passes.append(len(calls))
+        if len(passes) == 1:
+            time.sleep(1.0)  # a slow first pass: the other robots' requests arrive together
+        return real(calls)
+
+    policy.propose_batch = recording
+    robots = ["r0", "r1", "r2", "r3"]
+
+    def request(k):
+        rng = np.random.default_rng(k)
+        return protocol.ProposeRequest(
+            images=[protocol.Image.from_array(rng.integers(0, 255, (120, 160, 3), np.uint8),
+                                              "png") for _ in range(2)],
+            past_actions=rng.uniform(0, 0.2, (2, 2)).astype(np.float32), num_candidates=2 + k,
+            seed=k)
+
+    got: dict = {}
+
+    def ask(k):
+        got[k] = transport.request(b, protocol.key_propose(robots[k]), request(k),
+                                   protocol.ProposeReply, 20.0)
+
+    with serving(a, robots, policy):
+        wait_alive(b, protocol.key_alive("r3", "policy", "*"))
+        threads = [threading.Thread(target=ask, args=(3,))]
+        threads[0].start()
+        time.sleep(0.3)
+        for k in range(3):
+            threads.append(threading.Thread(target=ask, args=(k,)))
+            threads[-1].start()
+        for t in threads:
+            t.join(30)
+        # a bad request on one robot is answered with the field it got wrong, the rest go on
+        bad = request(1).model_copy(update={"past_actions": np.zeros((3, 2), np.float32)})
+        with pytest.raises(transport.RemoteError, match="past_actions"):
+            transport.request(b, protocol.key_propose("r1"), bad, protocol.ProposeReply, 10.0)
+    assert passes[:2] == [1, 3], passes
+    for k in range(4):
+        req = request(k)
+        alone = policy.propose([im.to_array() for im in req.images], req.past_actions,
+                               req.num_candidates, req.seed)
+        assert got[k].candidates.shape == (2 + k, 66, 2)
+        np.testing.assert_allclose(got[k].candidates, alone, rtol=1e-4, atol=1e-5)

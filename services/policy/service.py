@@ -1,22 +1,27 @@
 """``aifnav serve policy``: the candidate-proposal queryable (DESIGN §1, §3).
 
-Declares ``aif/<robot>/policy/propose``: a ProposeRequest (two images, two past actions, n, how
-many candidates, seed) is answered with a ProposeReply (candidates (C, 2 + T_F, 2), policy kind,
-infer_ms); anything invalid is answered with ``reply_err`` naming the field, and the service keeps
-serving.
+Declares ``aif/<robot>/policy/propose`` for every robot it serves (``--robot`` repeated): a
+ProposeRequest (two images, two past actions, n, how many candidates, seed) is answered with a
+ProposeReply (candidates (C, 2 + T_F, 2), policy kind, infer_ms); anything invalid is answered
+with ``reply_err`` naming the field, and the service keeps serving.
 Presence: the liveliness token ``aif/<robot>/alive/policy/<kind>``.
 
 Queries are queued by the zenoh callback and answered on the serving thread, so a slow model never
-blocks zenoh's own threads and CEM can itself query the world model while it answers. At most
-``MAX_QUEUED`` wait; more are refused at once with ``reply_err`` naming the cap, so a flood of
-requests cannot delay the selector's next one by minutes.
+blocks zenoh's own threads and CEM can itself query the world model while it answers. A fleet
+(issue 12): the requests of several robots waiting together are answered by one batched pass
+(``propose_batch``: diffusion and GSP; CEM one after another), each robot getting what it would
+get alone; a pass takes at most one request per robot, robots oldest request first, at most
+``--max-batch``. At most ``MAX_QUEUED`` wait per robot; more are refused at once with
+``reply_err`` naming the cap (not replaced: the waiting caller still wants its answer, see
+``services/worldmodel/worker.py``), so a flood cannot delay a robot's next request by minutes,
+nor another robot's at all.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
-import queue
 import threading
 import time
 
@@ -25,14 +30,16 @@ import torch
 
 from aifnav import protocol, sdnotify, transport
 from aifnav.models import checkpoint, efe
+from aifnav.models.policy.actions import ProposeCall
 from aifnav.models.policy.cem import CEMPolicy
 from aifnav.models.policy.config import CEMConfig, model_config
-from aifnav.models.policy.registry import POLICIES
+from aifnav.models.policy.registry import POLICIES, propose_batch
 from aifnav.presets import PRESET_NAMES
 
 log = logging.getLogger(__name__)
 
-MAX_QUEUED = 8  # propose queries waiting (the selector sends one at a time)
+MAX_QUEUED = 8  # propose queries waiting per robot (the selector sends one at a time)
+MAX_BATCH = 16  # requests (robots) in one batched pass
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -42,68 +49,130 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                              "directory whose config.json holds a CEM config")
     parser.add_argument("--preset", choices=PRESET_NAMES, default="cpu",
                         help="CEM sample counts when no --checkpoint is given")
-    parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
+    parser.add_argument("--robot", action="append", default=None,
+                        help="robot id to serve (repeatable; default tb4)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    parser.add_argument("--max-batch", type=int, default=MAX_BATCH,
+                        help="propose requests (one per robot) answered by one batched pass")
     transport.add_zenoh_args(parser)
 
 
-def answer(policy, payload: bytes) -> protocol.ProposeReply:
-    """ProposeRequest bytes → ProposeReply; bad input raises ProtocolError naming the field."""
+def decode_call(payload: bytes) -> ProposeCall:
+    """ProposeRequest bytes → the policy's call; bad input raises ProtocolError naming the field."""
     req = protocol.decode(protocol.ProposeRequest, payload)
     images = [img.to_array(f"ProposeRequest.images.{i}") for i, img in enumerate(req.images)]
-    t0 = time.perf_counter()
-    candidates = policy.propose(images, req.past_actions, req.num_candidates, req.seed, n=req.n)
-    infer_ms = 1000 * (time.perf_counter() - t0)
-    return protocol.ProposeReply(candidates=np.asarray(candidates, np.float32),
-                                 policy_kind=policy.kind, infer_ms=infer_ms)
+    return ProposeCall(images, req.past_actions, req.num_candidates, req.seed, req.n)
 
 
-def _respond(policy, query) -> None:
-    try:
-        reply = answer(policy, transport.payload_bytes(query))
-        query.reply(query.key_expr, reply.encode())
-        log.debug("proposed %s in %.1f ms", reply.candidates.shape, reply.infer_ms)
-    except protocol.ProtocolError as exc:
+class Waiting:
+    """Propose queries per robot, bounded; the fair pick of one batch (see the module doc)."""
+
+    def __init__(self, robots: list[str]) -> None:
+        self.queues = {r: collections.deque() for r in robots}  # (arrived, query)
+        self.ready = threading.Condition()
+
+    def put(self, robot: str, query) -> None:
+        with self.ready:
+            q = self.queues[robot]
+            if len(q) >= MAX_QUEUED:
+                query.reply_err(f"ProposeRequest: refused, {len(q)} propose queries already "
+                                f"wait for robot {robot} (cap {MAX_QUEUED})")
+                query.drop()
+                return
+            q.append((time.monotonic(), query))
+            self.ready.notify()
+
+    def take(self, max_batch: int, timeout: float) -> list[tuple[str, object]]:
+        """Each robot's oldest query, robots oldest first, at most ``max_batch``; waits up to
+        ``timeout`` for one."""
+        with self.ready:
+            if not any(self.queues.values()):
+                self.ready.wait(timeout)
+            heads = sorted((q[0][0], r) for r, q in self.queues.items() if q)
+            return [(r, self.queues[r].popleft()[1]) for _, r in heads[:max_batch]]
+
+    def drain(self) -> None:
+        with self.ready:
+            for q in self.queues.values():
+                while q:
+                    q.popleft()[1].drop()
+
+
+def _fail(query, exc: Exception, kind: str) -> None:
+    if isinstance(exc, protocol.ProtocolError):
         log.warning("invalid propose request: %s", exc)
         query.reply_err(str(exc))
-    except Exception as exc:  # noqa: BLE001 - a failed proposal must not take the service down
-        log.exception("propose failed")
-        query.reply_err(f"policy {policy.kind} failed: {type(exc).__name__}: {exc}")
-    finally:
-        query.drop()
+    else:
+        log.error("propose failed: %s: %s", type(exc).__name__, exc)
+        query.reply_err(f"policy {kind} failed: {type(exc).__name__}: {exc}")
+    query.drop()
 
 
-def serve(session, robot: str, policy, stop: transport.StopFlag) -> None:
-    """Answer propose queries on ``session`` until ``stop`` is set (callable from a thread)."""
-    pending: queue.Queue = queue.Queue(maxsize=MAX_QUEUED)
-
-    def enqueue(query) -> None:
+def respond(policy, batch: list[tuple[str, object]]) -> None:
+    """Answer one batch of one policy's queries: one batched pass; a batch that fails is
+    answered one by one, so a bad request fails alone."""
+    calls = []
+    for robot, query in batch:
         try:
-            pending.put_nowait(query)
-        except queue.Full:
-            query.reply_err(f"ProposeRequest: refused, {MAX_QUEUED} propose queries already "
-                            f"wait (cap {MAX_QUEUED})")
+            calls.append((robot, query, decode_call(transport.payload_bytes(query))))
+        except Exception as exc:  # noqa: BLE001 - answered, never left to time out
+            _fail(query, exc, policy.kind)
+    t0 = time.perf_counter()
+    try:
+        results = propose_batch(policy, [c for _, _, c in calls]) if calls else []
+    except Exception as exc:  # noqa: BLE001 - a failed proposal must not take the service down
+        if len(calls) == 1:
+            _fail(calls[0][1], exc, policy.kind)
+            return
+        log.warning("a batch of %d proposals failed; answering them one by one", len(calls))
+        for robot, query, _ in calls:
+            respond(policy, [(robot, query)])
+        return
+    ms = 1000 * (time.perf_counter() - t0)
+    for (_, query, _), cand in zip(calls, results, strict=True):
+        try:
+            reply = protocol.ProposeReply(candidates=np.asarray(cand, np.float32),
+                                          policy_kind=policy.kind, infer_ms=ms)
+            query.reply(query.key_expr, reply.encode())
             query.drop()
+        except Exception as exc:  # noqa: BLE001 - e.g. candidates a reply cannot carry
+            _fail(query, exc, policy.kind)
+    log.debug("proposed for %d robots in %.1f ms", len(calls), ms)
 
-    queryable = session.declare_queryable(protocol.key_propose(robot), enqueue)
-    token = transport.declare_alive(session, robot, "policy", policy.kind)
-    log.info("policy %s serving %s", policy.kind, protocol.key_propose(robot))
+
+def serve(session, robots: str | list[str], policy, stop: transport.StopFlag,
+          max_batch: int = MAX_BATCH) -> None:
+    """Answer propose queries on ``session`` until ``stop`` is set (callable from a thread).
+
+    ``policy``: one policy for every robot, or {robot: policy} (CEM: each robot's scorer asks
+    that robot's world model). Robots sharing a policy are batched together."""
+    robots = [robots] if isinstance(robots, str) else list(robots)
+    policies = policy if isinstance(policy, dict) else dict.fromkeys(robots, policy)
+    waiting = Waiting(robots)
+    decls = []
+    for r in robots:
+        decls += [session.declare_queryable(protocol.key_propose(r),
+                                            lambda q, r=r: waiting.put(r, q)),
+                  transport.declare_alive(session, r, "policy", policies[r].kind)]
+    log.info("policy %s serving %d robots %s", policies[robots[0]].kind, len(robots), robots)
     dog = sdnotify.Watchdog([threading.current_thread()]).start()
     try:
         while not stop.is_set():
-            try:
-                query = pending.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            _respond(policy, query)
+            batch = waiting.take(max_batch, timeout=0.1)
+            groups: dict[int, list] = {}
+            for robot, query in batch:
+                groups.setdefault(id(policies[robot]), []).append((robot, query))
+            batch = None  # hold no query: that would keep its caller's get open
+            for group in groups.values():
+                respond(policies[group[0][0]], group)
+            groups = group = None
     finally:
         dog.stop()
-        token.undeclare()
-        queryable.undeclare()
-        while not pending.empty():  # answer nobody late; finish the queries we hold
-            pending.get_nowait().drop()
-        log.info("policy %s stopped", policy.kind)
+        for d in reversed(decls):
+            d.undeclare()
+        waiting.drain()  # answer nobody late; finish the queries we hold
+        log.info("policy %s stopped", policies[robots[0]].kind)
 
 
 def efe_scorer(session, robot: str, M: int, N: int, timeout: float, mode: str = "full"):
@@ -120,13 +189,13 @@ def efe_scorer(session, robot: str, M: int, N: int, timeout: float, mode: str = 
     return score
 
 
-def build_policy(args: argparse.Namespace, session):
-    """The policy the flags ask for, loaded now (never at import)."""
+def build_policy(args: argparse.Namespace, session, robot: str | None = None):
+    """The policy the flags ask for, loaded now (never at import); CEM's scores ``robot``."""
     if args.kind == "cem":
         cfg = (CEMConfig.model_validate(checkpoint.read_meta(args.checkpoint)["model"])
                if args.checkpoint else model_config("cem", args.preset))
-        return CEMPolicy(cfg, efe_scorer(session, args.robot, cfg.M, cfg.N, cfg.efe_timeout,
-                                         cfg.mode))
+        return CEMPolicy(cfg, efe_scorer(session, robot or protocol.DEFAULT_ROBOT, cfg.M, cfg.N,
+                                         cfg.efe_timeout, cfg.mode))
     if not args.checkpoint:
         raise SystemExit(f"--checkpoint is required for --kind {args.kind}")
     policy = checkpoint.load_policy(args.checkpoint, args.device)
@@ -139,8 +208,12 @@ def build_policy(args: argparse.Namespace, session):
 def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
+    robots = args.robot or [protocol.DEFAULT_ROBOT]
     stop = transport.StopFlag().install()
     with transport.open_session(transport.config_from_args(args)) as session:
-        policy = build_policy(args, session)
-        serve(session, args.robot, policy, stop)
+        if args.kind == "cem":  # each robot's CEM scores with that robot's world model
+            policy = {r: build_policy(args, session, r) for r in robots}
+        else:
+            policy = build_policy(args, session)
+        serve(session, robots, policy, stop, args.max_batch)
     return 0
