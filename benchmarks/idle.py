@@ -39,6 +39,8 @@ import numpy as np
 
 from aifnav import presets, transport
 from aifnav.eval.nav import in_goal_fn
+from aifnav.eval.plan_runs import complete as _complete
+from aifnav.eval.plan_runs import idle_causes, runs_of
 from aifnav.eval.trial import TrialSpec, render_goal
 from aifnav.sim.patterns import CASES, PATTERNS
 from aifnav.stack import METHODS, Stack
@@ -136,37 +138,6 @@ def episode(overlap: str, case_id: int, max_steps: int, models: str | None, logs
             "decision_s": [float(np.percentile(totals, q)) for q in (50, 90, 100)]
             if totals else [],
             "ahead_steps_median": float(np.median(ahead[1:])) if len(ahead) > 1 else 0.0}
-
-
-def runs_of(ids: list[str]) -> list[tuple[str, int]]:
-    """Run-length code of the plan id per step: [(plan id, steps), ...]."""
-    runs: list[tuple[str, int]] = []
-    for pid in ids:
-        if runs and runs[-1][0] == pid:
-            runs[-1] = (pid, runs[-1][1] + 1)
-        else:
-            runs.append((pid, 1))
-    return runs
-
-
-def _complete(run: tuple[str, int]) -> bool:
-    pid, n = run
-    return bool(pid) and not pid.startswith("stop-") and n >= presets.T_A
-
-
-def idle_causes(runs: list[tuple[str, int]]) -> tuple[int, int]:
-    """Idle steps (waiting for a plan, stopped by the safety rules). Idle after a plan that ran
-    all its T_a steps: the next plan was late. Idle after a plan cut short (the dead-man's lease
-    lapsed or a producer's liveliness token went, so the bridge dropped it) or after a stop plan:
-    the safety rules stopped the robot, and it waits for the decision that follows."""
-    waiting = stopped = 0
-    for i, (pid, n) in enumerate(runs):
-        if not pid and i:
-            if _complete(runs[i - 1]):
-                waiting += n
-            else:
-                stopped += n
-    return waiting, stopped
 
 
 def busy_loop() -> subprocess.Popen:

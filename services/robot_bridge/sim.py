@@ -25,7 +25,12 @@ class SimBackend:
 
     def __init__(self, variant: str = "main", seed: int = 0,
                  camera_hw: tuple[int, int] = presets.CAMERA_HW,
-                 start: tuple[float, float, float] | None = None) -> None:
+                 start: tuple[float, float, float] | None = None, render: bool = True) -> None:
+        """``render`` False: every frame repeats the view rendered at the last reset (physics
+        and odometry still run): for benchmarks that measure the services, not what they see
+        (``benchmarks/fleet.py``; a frame costs 4–5 ms to render here)."""
+        self.render = render
+        self._still = None  # the view at the last reset (render False)
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mujoco")
         self.seed = seed
         self.camera_hw = camera_hw
@@ -54,11 +59,14 @@ class SimBackend:
             self.room, self.variant = room, variant
         else:
             self.room.reset(pose)
+        self._still = None
         return self._frame(False)
 
     def _frame(self, collision: bool) -> Frame:
-        return Frame(self.room.render(), tuple(self.room.odom), collision,
-                     tuple(self.room.pose), time.time())
+        image = self._still
+        if self.render or image is None:
+            image = self._still = self.room.render()
+        return Frame(image, tuple(self.room.odom), collision, tuple(self.room.pose), time.time())
 
     def _step(self, v, w, dt) -> Frame:
         return self._frame(self.room.step(v, w, dt) > 0)

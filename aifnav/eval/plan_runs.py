@@ -1,0 +1,56 @@
+"""Plan ids per step, as the bridge stamps them on its observations ('' = no plan step ran):
+run-length codes and what they say about plans that came late (issue 12; ``benchmarks/idle.py``,
+``benchmarks/fleet.py``)."""
+
+from __future__ import annotations
+
+from aifnav import presets
+
+
+def runs_of(ids: list[str]) -> list[tuple[str, int]]:
+    """Run-length code of the plan id per step: [(plan id, steps), ...]."""
+    runs: list[tuple[str, int]] = []
+    for pid in ids:
+        if runs and runs[-1][0] == pid:
+            runs[-1] = (pid, runs[-1][1] + 1)
+        else:
+            runs.append((pid, 1))
+    return runs
+
+
+def complete(run: tuple[str, int]) -> bool:
+    """A plan that ran all its T_a steps (not a stop plan, not cut short)."""
+    pid, n = run
+    return bool(pid) and not pid.startswith("stop-") and n >= presets.T_A
+
+
+def idle_causes(runs: list[tuple[str, int]]) -> tuple[int, int]:
+    """Idle steps (waiting for a plan, stopped by the safety rules). Idle after a plan that ran
+    all its T_a steps: the next plan was late. Idle after a plan cut short (the dead-man's lease
+    lapsed or a producer's liveliness token went, so the bridge dropped it) or after a stop plan:
+    the safety rules stopped the robot, and it waits for the decision that follows."""
+    waiting = stopped = 0
+    for i, (pid, n) in enumerate(runs):
+        if not pid and i:
+            if complete(runs[i - 1]):
+                waiting += n
+            else:
+                stopped += n
+    return waiting, stopped
+
+
+def plan_arrivals(runs: list[tuple[str, int]]) -> dict[str, int]:
+    """How each plan after the first arrived, from the runs of one robot's plan ids:
+    ``in_time`` (it followed the running plan with no idle step), ``late`` (the robot stood idle
+    after a whole plan: it ran out of plan; an idle run at the end counts, its plan not come),
+    ``after_stop`` (it followed a plan the safety rules cut short)."""
+    out = {"in_time": 0, "late": 0, "after_stop": 0}
+    start = next((i for i, (pid, _) in enumerate(runs) if pid), len(runs))
+    runs = runs[start:]
+    for i in range(1, len(runs)):
+        pid = runs[i][0]
+        if pid and runs[i - 1][0]:
+            out["in_time"] += 1
+        elif not pid:
+            out["late" if complete(runs[i - 1]) else "after_stop"] += 1
+    return out

@@ -1,0 +1,304 @@
+"""How many robots one host serves: N simulated robots against one world model and one policy.
+
+    python benchmarks/fleet.py [--robots 1 2 4 8 16 32] [--seconds 60] [--preset cpu|paper|tiny]
+                               [--device cpu|cuda] [--render] [--out results/fleet]
+                               [--logs out/fleet] [--threads 1] [--max-batch 8]
+
+For each N: a router, one world-model service and one policy service, each its own process (as
+``aifnav.stack`` starts them, serving robots r0 … r{N-1}), and in this process N sim bridges in
+real time (``--realtime``: one model step every dt whatever the planner does) and N selectors at
+the preset's M × N, all over Zenoh (shared memory off, so loopback resembles a link). The sims do
+not render (every frame repeats the view at the start pose; ``--render`` renders every step): the
+services' work does not depend on what the frames show, and 32 renderers would take a core.
+Robots start at the nine patterns' poses in turn, each with its own goal image.
+
+Measured once every robot has had its first plan, for ``--seconds`` of wall clock:
+- decisions per second (all robots), p50 / p99 decision latency (propose + EFE + select, as the
+  selector times it);
+- the fraction of plans that arrived before the robot ran out of plan: from the bridges'
+  observations, a plan is in time when it follows the running plan with no idle step
+  (``aifnav.eval.plan_runs.plan_arrivals``; an idle step at the end of the window counts as late);
+- "in time": every robot got a next plan and none came late.
+
+Weights: ``--preset cpu`` the committed ``models/``; ``paper`` and ``tiny``: random weights of
+those sizes (written under ``--logs``), since the cost does not depend on them.
+Writes ``fleet.json``, ``table.md`` and ``fleet.png`` (decisions/s and latency vs N) to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from aifnav import presets, protocol, transport
+from aifnav.eval.plan_runs import plan_arrivals, runs_of
+from aifnav.eval.trial import render_goal
+from aifnav.sim.patterns import PATTERNS
+from aifnav.stack import MODELS, Stack, StackSpec
+
+ROBOTS = [1, 2, 4, 8, 16, 32]
+
+
+def random_models(preset: str, out: Path) -> Path:
+    """mtrssm, feature and diffusion checkpoints of ``preset``'s sizes with random weights."""
+    import torch
+
+    from aifnav.models import checkpoint
+    from aifnav.models.policy.config import model_config
+    from aifnav.models.policy.registry import POLICIES
+    from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
+    from aifnav.models.worldmodel.feature import FeatureEncoder
+    from aifnav.models.worldmodel.registry import build_world_model
+
+    torch.manual_seed(0)
+    fcfg = presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, preset)
+    for name, model in (("mtrssm", build_world_model(world_model_config("mtrssm", preset))),
+                        ("feature", FeatureEncoder(fcfg)),
+                        ("diffusion", POLICIES["diffusion"](model_config("diffusion", preset)))):
+        checkpoint.save(out / name, model, {"kind": name, "model": model.cfg.model_dump(
+            mode="json")}, step=0)
+    return out
+
+
+class Services(Stack):
+    """Router + one world model + one policy serving ``robots`` (no bridge, no selector)."""
+
+    def __init__(self, robots: list[str], models: Path, log_dir: Path, device: str,
+                 threads: int, max_batch: int, lease_ms: int | None) -> None:
+        super().__init__(StackSpec(models=models, lease_ms=lease_ms), log_dir)
+        self.robots, self.device, self.threads, self.max_batch = robots, device, threads, max_batch
+
+    def commands(self) -> dict[str, list[str]]:
+        ck, z = self.spec.models, [*self._zenoh(), "--no-shm"]
+        robots = [a for r in self.robots for a in ("--robot", r)]
+        common = [*robots, "--device", self.device, "--threads", str(self.threads),
+                  "--max-batch", str(self.max_batch), *z]
+        cmds = {
+            "router": ["router", *self._zenoh(listen=True)],
+            "worldmodel": ["serve", "worldmodel", "--model", "mtrssm", "--checkpoint",
+                           str(ck / "mtrssm"), "--feature", str(ck / "feature"), *common],
+            "policy": ["serve", "policy", "--kind", "diffusion", "--checkpoint",
+                       str(ck / "diffusion"), *common],
+        }
+        if self.spec.lease_ms is not None:
+            cmds = {k: [*v, "--lease-ms", str(self.spec.lease_ms)] for k, v in cmds.items()}
+        return cmds
+
+    def start(self) -> Services:
+        self.start_one("router")
+        self.wait_router()
+        self.start_one("worldmodel")
+        self.start_one("policy")
+        return self
+
+
+class Robot:
+    """One simulated robot: a real-time sim bridge and a selector, in this process."""
+
+    def __init__(self, session, robot: str, k: int, M: int, N: int, render: bool,
+                 goals: dict) -> None:
+        from services.client.service import Client
+        from services.robot_bridge.service import Bridge, BridgeConfig
+        from services.robot_bridge.sim import SimBackend
+        from services.selector.service import Selector, SelectorConfig
+
+        p = PATTERNS[1 + k % len(PATTERNS)]
+        self.robot, self.start = robot, (p.x, p.y, p.yaw)
+        goal = PATTERNS[1 + (k + 4) % len(PATTERNS)]
+        if goal.name not in goals:
+            goals[goal.name] = render_goal((goal.x, goal.y, goal.yaw))
+        self.goal = goals[goal.name]
+        self.ids: list[tuple[float, int, str]] = []  # (time, step, plan id) of each observation
+        self.client = Client(session, robot)
+        self.backend = SimBackend(start=self.start, render=render)
+        self.bridge = Bridge(session, self.backend, BridgeConfig(robot=robot, lockstep=False))
+        self.selector = Selector(session, SelectorConfig(robot=robot, M=M, N=N, seed=k))
+        self.client.watch_obs(self._on_obs)
+
+    def _on_obs(self, obs: protocol.Observation) -> None:
+        if obs.episode == 1:
+            self.ids.append((time.monotonic(), obs.step, obs.plan_id))
+
+    def begin(self) -> None:
+        self.bridge.start()
+        self.selector.start()
+        self.client.wait_for(["worldmodel", "policy", "selector", "bridge"], timeout=120)
+        self.client.reset_episode(1)
+        time.sleep(0.2)  # every service sees the episode before the bridge's first frame
+        self.client.bridge_reset(self.start, 1, timeout=30)
+        self.client.set_goal(self.goal, name=self.robot, confirm=30)
+
+    def first_plan(self) -> bool:
+        return any(pid for _, _, pid in list(self.ids))
+
+    def close(self) -> None:
+        self.selector.close()
+        self.bridge.close()
+        self.client.close()
+
+
+def percentile(xs: list[float], q: float) -> float:
+    return float(np.percentile(xs, q)) if xs else float("nan")
+
+
+def fleet(n: int, args, models: Path, bar: tqdm) -> dict:
+    """One run with ``n`` robots; the row of the table."""
+    robots = [f"r{i}" for i in range(n)]
+    M, N = presets.EFE_SAMPLING[args.preset]
+    logs = Path(args.logs) / f"n{n}"
+    with Services(robots, models, logs, args.device, args.threads, args.max_batch,
+                  args.lease_ms) as stack, transport.open_session(transport.make_config(
+                      mode="client", connect=[stack.endpoint], multicast_scouting=False,
+                      shared_memory=False, lease_ms=args.lease_ms or presets.ZENOH_LEASE_MS)
+                  ) as session:
+        goals: dict = {}
+        fleet_ = [Robot(session, r, k, M, N, args.render, goals) for k, r in enumerate(robots)]
+        try:
+            starters = [threading.Thread(target=r.begin) for r in fleet_]
+            for t in starters:
+                t.start()
+            for t in starters:
+                t.join()
+            deadline = time.monotonic() + args.warmup
+            while not all(r.first_plan() for r in fleet_):
+                stack.check()
+                if time.monotonic() > deadline:
+                    break
+                time.sleep(0.2)
+            bar.set_postfix_str(f"N={n}")
+            t0, wall0 = time.monotonic(), time.time()
+            while (left := t0 + args.seconds - time.monotonic()) > 0:
+                time.sleep(min(1.0, left))
+                bar.update(min(1.0, left))
+                stack.check()
+            t1, wall1 = time.monotonic(), time.time()
+            reports = [(r.robot, list(r.selector.history)) for r in fleet_]
+            ids = [(r.robot, [pid for t, _, pid in list(r.ids) if t0 <= t < t1])
+                   for r in fleet_]
+        finally:
+            for r in fleet_:
+                r.close()
+            for r in fleet_:
+                r.backend.close()
+    decisions = [rep for _, hist in reports for rep in hist
+                 if rep.plan is not None and wall0 <= rep.plan.stamp < wall1]
+    latency = [rep.timings_ms["total"] / 1e3 for rep in decisions]
+    arrivals = {robot: plan_arrivals(runs_of(seq)) for robot, seq in ids}
+    in_time = sum(a["in_time"] for a in arrivals.values())
+    late = sum(a["late"] for a in arrivals.values())
+    stopped = sum(a["after_stop"] for a in arrivals.values())
+    starved = [robot for robot, a in arrivals.items() if a["in_time"] + a["late"] == 0]
+    return {"robots": n, "seconds": t1 - t0, "decisions": len(decisions),
+            "decisions_per_s": len(decisions) / (t1 - t0),
+            "latency_p50_s": percentile(latency, 50), "latency_p99_s": percentile(latency, 99),
+            "latency_max_s": max(latency, default=float("nan")),
+            "plans_in_time": in_time, "plans_late": late, "plans_after_stop": stopped,
+            "in_time_frac": in_time / max(1, in_time + late), "starved": starved,
+            "all_in_time": late == 0 and stopped == 0 and not starved,
+            "efe_infer_ms_p50": percentile([rep.timings_ms["efe_infer"] for rep in decisions],
+                                           50),
+            "loadavg_1min": os.getloadavg()[0]}
+
+
+def table(rows: list[dict], args) -> str:
+    head = ("| robots | decisions/s | decision p50 / p99 (s) | plans in time | late | after a "
+            "safety stop | every robot in time | EFE pass p50 (ms) | load avg |")
+    lines = [head, "|" + "---|" * 9]
+    for r in rows:
+        lines.append(f"| {r['robots']} | {r['decisions_per_s']:.2f} | {r['latency_p50_s']:.2f} / "
+                     f"{r['latency_p99_s']:.2f} | {100 * r['in_time_frac']:.1f} % "
+                     f"({r['plans_in_time']}) | {r['plans_late']} | {r['plans_after_stop']} | "
+                     f"{'yes' if r['all_in_time'] else 'no'} | {r['efe_infer_ms_p50']:.0f} | "
+                     f"{r['loadavg_1min']:.1f} |")
+    ok = [r["robots"] for r in rows if r["all_in_time"]]
+    lines += ["", f"Largest N with every robot's next plan in time: "
+                  f"{max(ok) if ok else 'none'} (preset {args.preset}, device {args.device}, "
+                  f"{args.seconds:.0f} s a run, plan T_a = {presets.T_A} steps × "
+                  f"{presets.DT} s)."]
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = [r["robots"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(n, [r["decisions_per_s"] for r in rows], "o-", label="decisions/s")
+    demand = [k / (presets.T_A * presets.DT) for k in n]
+    ax.plot(n, demand, "--", color="grey", label="needed: N / 6.4 s")
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("robots N")
+    ax.set_ylabel("decisions per second")
+    ax2 = ax.twinx()
+    ax2.plot(n, [r["latency_p50_s"] for r in rows], "s:", color="C3", label="p50 latency (s)")
+    ax2.set_ylabel("decision latency p50 (s)", color="C3")
+    for r in rows:
+        if not r["all_in_time"]:
+            ax.plot(r["robots"], r["decisions_per_s"], "x", color="red", ms=10)
+    lines = ax.get_legend_handles_labels()
+    lines2 = ax2.get_legend_handles_labels()
+    ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="upper left", fontsize=8)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--robots", type=int, nargs="+", default=ROBOTS)
+    parser.add_argument("--seconds", type=float, default=60.0, help="measured, per N")
+    parser.add_argument("--warmup", type=float, default=120.0,
+                        help="at most this long for every robot's first plan")
+    parser.add_argument("--preset", choices=list(presets.EFE_SAMPLING), default="cpu")
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per service")
+    parser.add_argument("--max-batch", type=int, default=8)
+    parser.add_argument("--lease-ms", type=int, default=None,
+                        help="every session's link lease (default: the preset's 300 ms)")
+    parser.add_argument("--render", action="store_true", help="render every frame")
+    parser.add_argument("--models", default=None,
+                        help="checkpoints (default: models/ at cpu, random weights otherwise)")
+    parser.add_argument("--out", default="results/fleet")
+    parser.add_argument("--logs", default="out/fleet")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    Path(args.logs).mkdir(parents=True, exist_ok=True)
+    # the in-process bridges' and selectors' logs, away from the progress bar
+    logging.basicConfig(filename=Path(args.logs) / "robots.log", level=logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.models:
+        models = Path(args.models)
+    elif args.preset == "cpu":
+        models = MODELS
+    else:
+        models = random_models(args.preset, Path(args.logs) / f"models-{args.preset}")
+    rows = []
+    with tqdm(total=args.seconds * len(args.robots), unit="s", desc="fleet") as bar:
+        for n in args.robots:
+            row = fleet(n, args, models, bar)
+            rows.append(row)
+            (out / "fleet.json").write_text(json.dumps(rows, indent=1))  # as they finish
+            tqdm.write(f"N={n}: {row['decisions_per_s']:.2f} decisions/s, p50 "
+                       f"{row['latency_p50_s']:.2f} s, in time {100 * row['in_time_frac']:.0f} %")
+    md = table(rows, args)
+    print(md)
+    (out / "table.md").write_text(md + "\n")
+    plot(rows, out / "fleet.png", f"one world model + one policy, preset {args.preset}, "
+                                  f"{args.device}")
+
+
+if __name__ == "__main__":
+    main()
