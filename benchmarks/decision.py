@@ -1,7 +1,8 @@
 """Milliseconds per decision (propose + EFE + select) at the cpu and paper presets, by stage.
 
     python benchmarks/decision.py [--presets cpu paper] [--repeats 3] [--device cpu|cuda]
-                                  [--threads 0]
+                                  [--threads 0] [--variants old new ...] [--tf32] [--bf16]
+                                  [--compile] [--out TABLE.md]
 
 One decision = the diffusion policy's propose (K = 10 DDIM steps, 8 candidates), the world model's
 EFE terms for the 8 candidates (M × N rollouts × T_F = 64 steps of decode + re-encode + f), and
@@ -15,13 +16,23 @@ Variants, timed side by side in one run (same weights, same inputs):
   ``torch.inference_mode`` — the same numbers (``tests/test_engine.py``);
 - ``new, stride 4``: the named option ``step_stride=4`` (a world model stepping every 4 control
   steps, ``aifnav/models/worldmodel/stride.py``): 16 imagined steps for a 64-step candidate.
+
+Speed options for a GPU, each a flag so they are measured against the plain run
+(``benchmarks/gpu.sh`` runs them side by side): ``--tf32`` (TF32 matmuls and convolutions),
+``--bf16`` (the world model's rollout autocast to bfloat16: changes the numbers, a named option;
+the diffusion policy stays fp32, its DDIM arithmetic in bf16 gave NaN candidates), ``--compile``
+(``torch.compile`` of the decoder, encoder and f; on CUDA mode ``reduce-overhead``, i.e. CUDA
+graphs of each, which removes the launch overhead of the 64-step loop's small kernels). FLOPs are
+counted on the plain models.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -68,9 +79,32 @@ def build(preset: str, device: torch.device, stride: int = 1):
 VARIANTS = {"old": (False, 1), "new": (True, 1), "new, stride 4": (True, 4)}
 
 
+def set_options(device: torch.device, tf32: bool) -> None:
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = tf32
+        torch.backends.cudnn.allow_tf32 = tf32
+        torch.backends.cudnn.benchmark = True  # fixed shapes: pick the fastest kernels once
+
+
+def compiled(wm, feature, device: torch.device):
+    """The decoder, encoder and f compiled (CUDA graphs on CUDA); the same modules otherwise."""
+    mode = "reduce-overhead" if device.type == "cuda" else "default"
+    wm.decode = torch.compile(wm.decode, mode=mode, dynamic=False)
+    wm.encode = torch.compile(wm.encode, mode=mode, dynamic=False)
+    feature.forward = torch.compile(feature.forward, mode=mode, dynamic=False)
+    return wm, feature
+
+
 def decision(wm, feature, policy, M: int, N: int, device: torch.device, seed: int = 0,
-             variant: str = "new"):
+             variant: str = "new", bf16: bool = False):
     """One decision's three stages; returns their times in ms."""
+    autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if bf16
+                else contextlib.nullcontext())
+    return _decision(wm, feature, policy, M, N, device, seed, variant, autocast)
+
+
+def _decision(wm, feature, policy, M: int, N: int, device: torch.device, seed: int,
+              variant: str, autocast):
     rng = np.random.default_rng(seed)
     images = rng.integers(0, 255, (2, *presets.POLICY_HW, 3), dtype=np.uint8)
     past = np.zeros((2, 2), np.float32)
@@ -79,19 +113,21 @@ def decision(wm, feature, policy, M: int, N: int, device: torch.device, seed: in
     cands = policy.propose(images, past, presets.NUM_CANDIDATES, seed=seed)  # (8, 66, 2)
     sync(device)
     t1 = time.perf_counter()
-    if variant == "old":
-        with torch.no_grad():
-            gen = torch.Generator(device=device)
-            gen.manual_seed(seed)
-            belief = wm.initial(1)
-            goal = feature(torch.rand(1, 3, *presets.WORLD_MODEL_HW, device=device))[0]
-            futures = torch.as_tensor(cands[:, 2:], device=device)
-            epi, ext = efe_terms(wm, feature, belief, futures, goal, M, N, generator=gen)
-            epi, ext = epi.cpu().numpy(), ext.cpu().numpy()
-    else:
-        engine = Engine(wm, feature, device, channels_last=VARIANTS[variant][0])
-        goal = engine.feature(rng.integers(0, 255, (*presets.WORLD_MODEL_HW, 3), dtype=np.uint8))
-        epi, ext = engine.efe(engine.initial(), cands[:, 2:], goal, M, N, seed)
+    with autocast:
+        if variant == "old":
+            with torch.no_grad():
+                gen = torch.Generator(device=device)
+                gen.manual_seed(seed)
+                belief = wm.initial(1)
+                goal = feature(torch.rand(1, 3, *presets.WORLD_MODEL_HW, device=device))[0]
+                futures = torch.as_tensor(cands[:, 2:], device=device)
+                epi, ext = efe_terms(wm, feature, belief, futures, goal, M, N, generator=gen)
+                epi, ext = epi.cpu().numpy(), ext.cpu().numpy()
+        else:
+            engine = Engine(wm, feature, device, channels_last=VARIANTS[variant][0])
+            goal = engine.feature(rng.integers(0, 255, (*presets.WORLD_MODEL_HW, 3),
+                                               dtype=np.uint8))
+            epi, ext = engine.efe(engine.initial(), cands[:, 2:], goal, M, N, seed)
     sync(device)
     t2 = time.perf_counter()
     G = efe.combine(epi, ext, 0, "full")
@@ -103,28 +139,39 @@ def decision(wm, feature, policy, M: int, N: int, device: torch.device, seed: in
     return times
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--presets", nargs="+", default=["cpu", "paper"])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--threads", type=int, default=0)
-    args = parser.parse_args()
+    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
+    parser.add_argument("--tf32", action="store_true", help="CUDA: TF32 matmuls/convolutions")
+    parser.add_argument("--bf16", action="store_true", help="autocast to bfloat16")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile decoder, encoder, f (CUDA graphs on CUDA)")
+    parser.add_argument("--out", default=None, help="also write the table here (markdown)")
+    args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device is available")
+    set_options(device, args.tf32)
     rate = matmul_rate(device)
-    print(f"device {device} ({torch.get_num_threads()} threads), measured fp32 matmul "
-          f"{rate:.1f} GFLOP/s")
-    header = (f"{'preset':<7} {'variant':<14} {'M×N':>5} {'steps':>6} {'propose ms':>11} "
-              f"{'EFE ms':>9} {'select ms':>10} {'total ms':>9} {'GFLOP':>7} {'of peak':>8} "
-              f"{'vs old':>7}")
-    print(header)
-    print("-" * len(header))
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    options = ", ".join(o for o in ("tf32", "bf16", "compile") if getattr(args, o)) or "fp32"
+    print(f"device {device} ({name}, {torch.get_num_threads()} threads), options {options}, "
+          f"measured fp32 matmul {rate:.1f} GFLOP/s")
+    cols = ["preset", "variant", "M×N", "steps", "propose ms", "EFE ms", "select ms", "total ms",
+            "GFLOP", "of peak", "vs first"]
+    rows = []
     for preset in args.presets:
         M, N = presets.EFE_SAMPLING[preset]
         built = {}
-        for variant, (_, stride) in VARIANTS.items():
+        first_total = None
+        for variant in args.variants:
+            stride = VARIANTS[variant][1]
             if stride not in built:
                 built[stride] = build(preset, device, stride)
             wm, feature, policy = built[stride]
@@ -133,17 +180,31 @@ def main() -> None:
                 with FlopCounterMode(display=False) as counter:
                     decision(wm, feature, policy, M, N, device, variant=variant)
             gflop = counter.get_total_flops() / 1e9
-            runs = []
-            for i in range(args.repeats):
-                runs.append(decision(wm, feature, policy, M, N, device, seed=i, variant=variant))
+            if args.compile:
+                built[stride] = wm, feature, policy = (*compiled(wm, feature, device), policy)
+                for _ in range(3):  # compile, then record the graphs
+                    decision(wm, feature, policy, M, N, device, variant=variant, bf16=args.bf16)
+            elif args.bf16:
+                decision(wm, feature, policy, M, N, device, variant=variant, bf16=True)
+            runs = [decision(wm, feature, policy, M, N, device, seed=i, variant=variant,
+                             bf16=args.bf16) for i in range(args.repeats)]
             med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-            if variant == "old":
-                old_total = med["total"]
+            first_total = first_total or med["total"]
             steps = presets.T_F // stride
             frac = gflop / (med["total"] / 1e3) / rate
-            print(f"{preset:<7} {variant:<14} {f'{M}×{N}':>5} {steps:>6} {med['propose']:>11.0f} "
-                  f"{med['efe']:>9.0f} {med['select']:>10.2f} {med['total']:>9.0f} "
-                  f"{gflop:>7.1f} {100 * frac:>7.1f}% {old_total / med['total']:>6.2f}×")
+            rows.append([preset, variant, f"{M}×{N}", str(steps), f"{med['propose']:.0f}",
+                         f"{med['efe']:.0f}", f"{med['select']:.2f}", f"{med['total']:.0f}",
+                         f"{gflop:.1f}", f"{100 * frac:.1f}%",
+                         f"{first_total / med['total']:.2f}×"])
+            print(" | ".join(rows[-1]), flush=True)
+    md = "\n".join([f"device {name}, options {options}, fp32 matmul {rate:.1f} GFLOP/s, "
+                     f"{args.repeats} repeats (median)", "",
+                     "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols),
+                     *("| " + " | ".join(r) + " |" for r in rows)])
+    print(md)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(md + "\n")
 
 
 if __name__ == "__main__":

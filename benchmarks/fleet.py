@@ -31,6 +31,8 @@ import argparse
 import json
 import logging
 import os
+import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -273,6 +275,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default="results/fleet")
     parser.add_argument("--logs", default="out/fleet")
     args = parser.parse_args(argv)
+    # a SIGTERM (or a timeout) unwinds the with-blocks, so the services' processes stop too
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     Path(args.logs).mkdir(parents=True, exist_ok=True)

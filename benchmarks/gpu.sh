@@ -1,0 +1,117 @@
+#!/usr/bin/env bash
+# One prepared run for a GPU machine (issue 12): the decision benchmark at the paper and cpu
+# presets, plain fp32 and with each speed option (TF32, bf16, torch.compile / CUDA graphs) side by
+# side, then the fleet benchmark on the same device; every table under --out.
+#
+#   bash benchmarks/gpu.sh                       # on the GPU machine: everything, ~8 min
+#   bash benchmarks/gpu.sh --device cpu --presets tiny --repeats 1 --options plain \
+#        --variants 'new' --fleet-preset tiny --fleet-robots 1 --fleet-seconds 3 --out /tmp/gpu
+#                                                # the same script on CPU, in seconds (a test)
+#
+# Each step runs under its own time limit and a failed step does not stop the others; what each
+# step did is in --out/README.md (its command, exit status, table). Options pay only where the
+# table says so: compare each decision-<option>.md with decision-plain.md (same device, same run).
+set -uo pipefail
+
+DEVICE=cuda
+OUT=results/gpu
+PRESETS="paper cpu"
+REPEATS=3
+OPTIONS="plain tf32 bf16 compile"
+VARIANTS=""
+FLEET_PRESET=paper
+FLEET_ROBOTS="1 2 4 8 16 32"
+FLEET_SECONDS=20
+FLEET_WARMUP=90
+STEP_LIMIT=240  # seconds, per step
+PY=${PYTHON:-python}
+
+usage() { sed -n '2,16p' "$0"; exit "${1:-0}"; }
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --device) DEVICE=$2; shift 2 ;;
+    --out) OUT=$2; shift 2 ;;
+    --presets) PRESETS=$2; shift 2 ;;
+    --repeats) REPEATS=$2; shift 2 ;;
+    --options) OPTIONS=$2; shift 2 ;;
+    --variants) VARIANTS=$2; shift 2 ;;
+    --fleet-preset) FLEET_PRESET=$2; shift 2 ;;
+    --fleet-robots) FLEET_ROBOTS=$2; shift 2 ;;
+    --fleet-seconds) FLEET_SECONDS=$2; shift 2 ;;
+    --fleet-warmup) FLEET_WARMUP=$2; shift 2 ;;
+    --step-limit) STEP_LIMIT=$2; shift 2 ;;
+    -h|--help) usage 0 ;;
+    *) echo "gpu.sh: unknown flag $1" >&2; usage 2 ;;
+  esac
+done
+
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+cd "$ROOT" || exit 1
+export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}" MUJOCO_GL=${MUJOCO_GL:-egl}
+mkdir -p "$OUT"
+LOGS="out/gpu"
+mkdir -p "$LOGS"
+REPORT="$OUT/README.md"
+FAILED=0
+
+{
+  echo "# GPU run ($(date -u +%Y-%m-%dT%H:%MZ))"
+  echo
+  echo "\`bash benchmarks/gpu.sh --device $DEVICE --presets \"$PRESETS\" --repeats $REPEATS" \
+       "--options \"$OPTIONS\" --fleet-preset $FLEET_PRESET --fleet-robots \"$FLEET_ROBOTS\"" \
+       "--fleet-seconds $FLEET_SECONDS\`"
+  echo
+  echo '```'
+  "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda,
+'available', torch.cuda.is_available(),
+torch.cuda.get_device_name() if torch.cuda.is_available() else '')" 2>&1
+  command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version \
+    --format=csv,noheader 2>&1
+  echo "cpus $(nproc)"
+  echo '```'
+} > "$REPORT"
+
+# step NAME TABLE -- COMMAND...: run it under the limit, log it, append its table to the report
+step() {
+  local name=$1 table=$2; shift 3
+  echo "== $name: $*"
+  local t0=$SECONDS
+  timeout "$STEP_LIMIT" "$@" > "$LOGS/$name.log" 2>&1
+  local rc=$?
+  tail -n 20 "$LOGS/$name.log"
+  {
+    echo
+    echo "## $name (exit $rc, $((SECONDS - t0)) s)"
+    echo
+    echo "\`$*\`"
+    echo
+    if [ -f "$table" ]; then cat "$table"; else echo "(no table: see $LOGS/$name.log)"; \
+      echo '```'; tail -n 15 "$LOGS/$name.log"; echo '```'; fi
+  } >> "$REPORT"
+  [ $rc -eq 0 ] || FAILED=$((FAILED + 1))
+}
+
+variant_args=()
+if [ -n "$VARIANTS" ]; then
+  IFS=';' read -r -a vs <<< "$VARIANTS"  # names as decision.py has them, ';' between
+  variant_args=(--variants "${vs[@]}")
+fi
+read -r -a presets <<< "$PRESETS"
+for opt in $OPTIONS; do
+  flags=()
+  [ "$opt" = plain ] || flags=("--$opt")
+  rm -f "$OUT/decision-$opt.md"
+  step "decision-$opt" "$OUT/decision-$opt.md" -- \
+    "$PY" benchmarks/decision.py --device "$DEVICE" --presets "${presets[@]}" \
+      --repeats "$REPEATS" "${variant_args[@]}" "${flags[@]}" --out "$OUT/decision-$opt.md"
+done
+
+read -r -a robots <<< "$FLEET_ROBOTS"
+rm -f "$OUT/fleet-$FLEET_PRESET/table.md"
+step "fleet-$FLEET_PRESET" "$OUT/fleet-$FLEET_PRESET/table.md" -- \
+  "$PY" benchmarks/fleet.py --device "$DEVICE" --preset "$FLEET_PRESET" --robots "${robots[@]}" \
+    --seconds "$FLEET_SECONDS" --warmup "$FLEET_WARMUP" --out "$OUT/fleet-$FLEET_PRESET" \
+    --logs "$LOGS/fleet-$FLEET_PRESET"
+
+echo "gpu.sh: $FAILED step(s) failed; report in $REPORT"
+exit "$FAILED"

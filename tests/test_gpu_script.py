@@ -1,0 +1,32 @@
+"""benchmarks/gpu.sh, the one prepared GPU run, also runs on CPU (``--device cpu``, tiny sizes,
+a short fleet): every step exits 0 and writes its table under --out, and the report names them."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.slow
+def test_gpu_script_runs_on_cpu_with_tiny_sizes(tmp_path):
+    out = tmp_path / "gpu"
+    env = {**os.environ, "PYTHON": sys.executable, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        ["bash", str(ROOT / "benchmarks" / "gpu.sh"), "--device", "cpu", "--presets", "tiny",
+         "--repeats", "1", "--options", "plain", "--variants", "new", "--fleet-preset", "tiny",
+         "--fleet-robots", "1", "--fleet-seconds", "2", "--fleet-warmup", "30", "--out",
+         str(out)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    decision = (out / "decision-plain.md").read_text()
+    assert "| tiny | new | 1×2 | 64 |" in decision
+    fleet = (out / "fleet-tiny" / "table.md").read_text()
+    assert fleet.startswith("| robots | decisions/s") and "\n| 1 |" in fleet
+    assert (out / "fleet-tiny" / "fleet.png").stat().st_size > 0
+    report = (out / "README.md").read_text()
+    assert "## decision-plain (exit 0" in report and "## fleet-tiny (exit 0" in report
