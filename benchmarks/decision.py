@@ -32,13 +32,13 @@ import argparse
 import contextlib
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from aifnav import presets
+from aifnav.atomic import write_text
 from aifnav.models import efe
 from aifnav.models.policy.config import model_config
 from aifnav.models.policy.registry import POLICIES
@@ -203,8 +203,7 @@ def main(argv: list[str] | None = None) -> None:
                      *("| " + " | ".join(r) + " |" for r in rows)])
     print(md)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(md + "\n")
+        write_text(args.out, md + "\n")
 
 
 if __name__ == "__main__":

@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # One prepared run for a GPU machine (issue 12): the decision benchmark at the paper and cpu
 # presets, plain fp32 and with each speed option (TF32, bf16, torch.compile / CUDA graphs) side by
-# side, then the fleet benchmark on the same device; every table under --out.
+# side; whether batching several robots pays (benchmarks/batch.py); then the fleet benchmark on
+# the same device; every table under --out.
 #
 #   bash benchmarks/gpu.sh                       # on the GPU machine: everything, ~8 min
 #   bash benchmarks/gpu.sh --device cpu --presets tiny --repeats 1 --options plain \
-#        --variants 'new' --fleet-preset tiny --fleet-robots 1 --fleet-seconds 3 --out /tmp/gpu
+#        --variants 'new' --batch-robots '1 2' --fleet-preset tiny --fleet-robots 1 --fleet-seconds 3 --out /tmp/gpu
 #                                                # the same script on CPU, in seconds (a test)
 #
 # Each step runs under its own time limit and a failed step does not stop the others; what each
@@ -19,6 +20,7 @@ PRESETS="paper cpu"
 REPEATS=3
 OPTIONS="plain tf32 bf16 compile"
 VARIANTS=""
+BATCH_ROBOTS="1 2 4 8 16"
 FLEET_PRESET=paper
 FLEET_ROBOTS="1 2 4 8 16 32"
 FLEET_SECONDS=20
@@ -35,6 +37,7 @@ while [ $# -gt 0 ]; do
     --repeats) REPEATS=$2; shift 2 ;;
     --options) OPTIONS=$2; shift 2 ;;
     --variants) VARIANTS=$2; shift 2 ;;
+    --batch-robots) BATCH_ROBOTS=$2; shift 2 ;;
     --fleet-preset) FLEET_PRESET=$2; shift 2 ;;
     --fleet-robots) FLEET_ROBOTS=$2; shift 2 ;;
     --fleet-seconds) FLEET_SECONDS=$2; shift 2 ;;
@@ -104,6 +107,15 @@ for opt in $OPTIONS; do
   step "decision-$opt" "$OUT/decision-$opt.md" -- \
     "$PY" benchmarks/decision.py --device "$DEVICE" --presets "${presets[@]}" \
       --repeats "$REPEATS" "${variant_args[@]}" "${flags[@]}" --out "$OUT/decision-$opt.md"
+done
+
+# does batching several robots pay on this device (what the services' batch caps rest on)
+read -r -a batch_robots <<< "$BATCH_ROBOTS"
+for preset in "${presets[@]}"; do
+  rm -f "$OUT/batch-$preset.md"
+  step "batch-$preset" "$OUT/batch-$preset.md" -- \
+    "$PY" benchmarks/batch.py --device "$DEVICE" --preset "$preset" \
+      --robots "${batch_robots[@]}" --out "$OUT/batch-$preset.md"
 done
 
 read -r -a robots <<< "$FLEET_ROBOTS"

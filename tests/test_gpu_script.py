@@ -19,7 +19,8 @@ def test_gpu_script_runs_on_cpu_with_tiny_sizes(tmp_path):
     env = {**os.environ, "PYTHON": sys.executable, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(
         ["bash", str(ROOT / "benchmarks" / "gpu.sh"), "--device", "cpu", "--presets", "tiny",
-         "--repeats", "1", "--options", "plain", "--variants", "new", "--fleet-preset", "tiny",
+         "--repeats", "1", "--options", "plain", "--variants", "new", "--batch-robots", "1 2",
+         "--fleet-preset", "tiny",
          "--fleet-robots", "1", "--fleet-seconds", "2", "--fleet-warmup", "30", "--out",
          str(out)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -29,4 +30,6 @@ def test_gpu_script_runs_on_cpu_with_tiny_sizes(tmp_path):
     assert fleet.startswith("| robots | decisions/s") and "\n| 1 |" in fleet
     assert (out / "fleet-tiny" / "fleet.png").stat().st_size > 0
     report = (out / "README.md").read_text()
-    assert "## decision-plain (exit 0" in report and "## fleet-tiny (exit 0" in report
+    assert "| 2 |" in (out / "batch-tiny.md").read_text()
+    for step in ("decision-plain", "batch-tiny", "fleet-tiny"):
+        assert f"## {step} (exit 0" in report

@@ -8,9 +8,10 @@ extrinsic terms of each candidate and ``infer_ms``.
 One service serves a fleet (``--robot`` repeated): the EFE requests of several robots that are
 ready together are answered by one batched rollout (``Engine.efe_many``), each robot getting the
 numbers it would get alone; at most one request per robot a pass, oldest first, at most
-``--max-batch`` a pass, at most ``MAX_PENDING`` waiting per robot (more are refused with
-``reply_err`` naming the cap). The loop, the fairness and the bound: ``worker.py``. ``infer_ms`` is
-the time of the pass that answered the request.
+``--max-batch`` requests and ``--max-rollouts`` rollouts a pass (by device: batching pays on a
+GPU, and on a CPU only while the batch stays in cache), at most ``MAX_PENDING`` waiting per robot
+(more are refused with ``reply_err`` naming the cap). The loop, the fairness and the bound:
+``worker.py``. ``infer_ms`` is the time of the pass that answered the request.
 
 It holds the goal message too and answers it on ``goal`` (beside the selector), and asks for it
 when it starts, so a restart of either one loses no goal.
@@ -23,6 +24,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 
+import torch
 import zenoh
 
 from aifnav import protocol, transport
@@ -46,16 +48,22 @@ class RobotState:
 
 MAX_PENDING = 32  # EFE queries waiting per robot (the selector has one, CEM one at a time)
 MAX_BATCH = 8  # requests (robots) in one batched rollout
-# rollouts (candidates × M × N) in one pass: 8 robots at the paper's 8 × 5 × 5, so a pass of the
-# paper preset stays ~ 1,600 images a step (decoder activations ~ 0.5 GB at 60×80)
-MAX_ROLLOUTS = 1600
+# Rollouts (candidates × M × N) in one pass, by device. CUDA: 8 robots at the paper's 8 × 5 × 5,
+# ~1,600 images a step (decoder activations ~0.5 GB at 60×80). CPU: batching pays only while the
+# activations stay in cache; measured here (cpu preset, 32 rollouts a robot, 1 thread, loaded
+# machine), R robots one after another vs one batch: R = 2 1.12× faster batched, R = 4 0.83×,
+# R = 8 0.75× (slower). So on CPU a pass holds 2 robots' worth (64 rollouts) at the cpu preset.
+MAX_ROLLOUTS = {"cuda": 1600, "cpu": 64}
 
 
 class WorldModelService(EfeWorker):
     role = "world model"
 
     def __init__(self, session: zenoh.Session, engine, robots: list[str], kind: str,
-                 max_batch: int = MAX_BATCH, max_rollouts: int = MAX_ROLLOUTS) -> None:
+                 max_batch: int = MAX_BATCH, max_rollouts: int | None = None) -> None:
+        """``max_rollouts`` None: the device's (``MAX_ROLLOUTS``)."""
+        if max_rollouts is None:
+            max_rollouts = MAX_ROLLOUTS.get(torch.device(engine.device).type, 64)
         super().__init__(robots, MAX_PENDING, max_batch, max_rollouts)
         self.session = session
         self.engine = engine
@@ -213,6 +221,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
     parser.add_argument("--max-batch", type=int, default=MAX_BATCH,
                         help="EFE requests (one per robot) answered by one batched rollout")
+    parser.add_argument("--max-rollouts", type=int, default=None,
+                        help="candidates x M x N in one batched rollout (default: cuda 1600, "
+                             "cpu 64, as measured; 0: no cap)")
     transport.add_zenoh_args(parser)
 
 
@@ -223,7 +234,8 @@ def run(args: argparse.Namespace) -> int:
     stop = transport.StopFlag().install()
     with transport.open_session(transport.config_from_args(args)) as session:
         service = WorldModelService(session, engine, args.robot or [protocol.DEFAULT_ROBOT],
-                                    engine.kind, max_batch=args.max_batch).start()
+                                    engine.kind, max_batch=args.max_batch,
+                                    max_rollouts=args.max_rollouts).start()
         transport.serve_until(stop, [service.thread])
         service.close()
     return 0

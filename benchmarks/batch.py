@@ -1,0 +1,96 @@
+"""Does batching several robots' requests pay on this device? R requests one after another vs one
+batched pass, for the world model's EFE (``Engine.efe_many``) and the policy's proposals
+(``propose_batch``): what the fleet services' batch caps are set from.
+
+    python benchmarks/batch.py [--preset cpu] [--device cpu|cuda] [--robots 1 2 4 8]
+                               [--threads 1] [--out TABLE.md]
+
+``--preset cpu``: the committed ``models/``; other presets random weights of their sizes (the
+cost does not depend on them). Every robot: 8 candidates × T_F = 64 at the preset's M × N.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from aifnav import presets
+from aifnav.atomic import write_text
+from aifnav.models.checkpoint import load_feature, load_policy, load_world_model
+from aifnav.models.policy.actions import ProposeCall
+from aifnav.models.policy.config import model_config
+from aifnav.models.policy.registry import POLICIES, propose_batch
+from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
+from aifnav.models.worldmodel.engine import EfeCall, Engine
+from aifnav.models.worldmodel.feature import FeatureEncoder
+from aifnav.models.worldmodel.registry import build_world_model
+from aifnav.stack import MODELS
+
+
+def models(preset: str, device: torch.device):
+    if preset == "cpu":
+        return (load_world_model(MODELS / "mtrssm", str(device)),
+                load_feature(MODELS / "feature", str(device)),
+                load_policy(MODELS / "diffusion", str(device)))
+    fcfg = presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, preset)
+    return (build_world_model(world_model_config("mtrssm", preset)).to(device).eval(),
+            FeatureEncoder(fcfg).to(device).eval(),
+            POLICIES["diffusion"](model_config("diffusion", preset)).to(device).eval())
+
+
+def timed(fn, device: torch.device) -> float:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return (time.perf_counter() - t0) * 1e3
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--preset", default="cpu", choices=list(presets.EFE_SAMPLING))
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--robots", type=int, nargs="+", default=[1, 2, 4, 8])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    wm, feature, policy = models(args.preset, device)
+    engine = Engine(wm, feature, device)
+    M, N = presets.EFE_SAMPLING[args.preset]
+    rng = np.random.default_rng(0)
+    goal = engine.feature(rng.integers(0, 255, (*presets.CAMERA_HW, 3), dtype=np.uint8))
+    most = max(args.robots)
+    efe_calls = [EfeCall(engine.initial(), rng.uniform(-0.1, 0.3, (presets.NUM_CANDIDATES,
+                                                                   presets.T_F, 2))
+                         .astype(np.float32), goal, M, N, k) for k in range(most)]
+    prop_calls = [ProposeCall(rng.integers(0, 255, (2, *presets.CAMERA_HW, 3), dtype=np.uint8),
+                              np.zeros((2, 2), np.float32), presets.NUM_CANDIDATES, k)
+                  for k in range(most)]
+    engine.efe_many(efe_calls[:1])  # warm-up
+    propose_batch(policy, prop_calls[:1])
+    lines = [f"preset {args.preset} (M×N {M}×{N}), device {device}, {args.threads} threads", "",
+             "| robots R | EFE one by one ms | EFE batched ms | speed-up | propose one by one ms "
+             "| propose batched ms | speed-up |", "|---|---|---|---|---|---|---|"]
+    for r in args.robots:
+        e1 = timed(lambda r=r: [engine.efe(*c) for c in efe_calls[:r]], device)
+        eb = timed(lambda r=r: engine.efe_many(efe_calls[:r]), device)
+        p1 = timed(lambda r=r: [policy.propose(*c) for c in prop_calls[:r]], device)
+        pb = timed(lambda r=r: propose_batch(policy, prop_calls[:r]), device)
+        lines.append(f"| {r} | {e1:.0f} | {eb:.0f} | {e1 / eb:.2f}× | {p1:.0f} | {pb:.0f} | "
+                     f"{p1 / pb:.2f}× |")
+        print(lines[-1], flush=True)
+    md = "\n".join(lines)
+    print(md)
+    if args.out:
+        write_text(args.out, md + "\n")
+
+
+if __name__ == "__main__":
+    main()
