@@ -4,7 +4,7 @@
 # side; whether batching several robots pays (benchmarks/batch.py); then the fleet benchmark on
 # the same device; every table under --out.
 #
-#   bash benchmarks/gpu.sh                       # on the GPU machine: everything, ~8 min
+#   bash benchmarks/gpu.sh                       # on the GPU machine: everything, < 9.5 min
 #   bash benchmarks/gpu.sh --device cpu --presets tiny --repeats 1 --options plain \
 #        --variants 'new' --batch-robots '1 2' --fleet-preset tiny --fleet-robots 1 --fleet-seconds 3 --out /tmp/gpu
 #                                                # the same script on CPU, in seconds (a test)
@@ -23,9 +23,11 @@ VARIANTS=""
 BATCH_ROBOTS="1 2 4 8 16"
 FLEET_PRESET=paper
 FLEET_ROBOTS="1 2 4 8 16 32"
-FLEET_SECONDS=20
-FLEET_WARMUP=90
-STEP_LIMIT=240  # seconds, per step
+FLEET_SECONDS=15
+FLEET_WARMUP=60
+STEP_LIMIT=150  # seconds, per decision / batch step
+FLEET_LIMIT=300  # seconds, the fleet step
+BUDGET=570  # seconds for the whole run (the device runs one command for at most 600 s)
 PY=${PYTHON:-python}
 
 usage() { sed -n '2,16p' "$0"; exit "${1:-0}"; }
@@ -43,6 +45,8 @@ while [ $# -gt 0 ]; do
     --fleet-seconds) FLEET_SECONDS=$2; shift 2 ;;
     --fleet-warmup) FLEET_WARMUP=$2; shift 2 ;;
     --step-limit) STEP_LIMIT=$2; shift 2 ;;
+    --fleet-limit) FLEET_LIMIT=$2; shift 2 ;;
+    --budget) BUDGET=$2; shift 2 ;;
     -h|--help) usage 0 ;;
     *) echo "gpu.sh: unknown flag $1" >&2; usage 2 ;;
   esac
@@ -74,12 +78,22 @@ torch.cuda.get_device_name() if torch.cuda.is_available() else '')" 2>&1
   echo '```'
 } > "$REPORT"
 
-# step NAME TABLE -- COMMAND...: run it under the limit, log it, append its table to the report
+# step NAME TABLE LIMIT -- COMMAND...: run it for at most LIMIT s, and never past the budget less
+# what the fleet step keeps for itself; log it, append its table to the report
 step() {
-  local name=$1 table=$2; shift 3
-  echo "== $name: $*"
+  local name=$1 table=$2 limit=$3; shift 4
+  local left=$((BUDGET - SECONDS))
+  [ "$name" = "fleet-$FLEET_PRESET" ] || left=$((left - FLEET_LIMIT))
+  [ "$limit" -le "$left" ] || limit=$left
+  if [ "$limit" -lt 10 ]; then
+    echo "== $name: skipped, the budget is spent"
+    printf '\n## %s: skipped (budget of %s s spent)\n' "$name" "$BUDGET" >> "$REPORT"
+    FAILED=$((FAILED + 1))
+    return
+  fi
+  echo "== $name (at most $limit s): $*"
   local t0=$SECONDS
-  timeout "$STEP_LIMIT" "$@" > "$LOGS/$name.log" 2>&1
+  timeout -s TERM -k 10 "$limit" "$@" > "$LOGS/$name.log" 2>&1
   local rc=$?
   tail -n 20 "$LOGS/$name.log"
   {
@@ -104,7 +118,7 @@ for opt in $OPTIONS; do
   flags=()
   [ "$opt" = plain ] || flags=("--$opt")
   rm -f "$OUT/decision-$opt.md"
-  step "decision-$opt" "$OUT/decision-$opt.md" -- \
+  step "decision-$opt" "$OUT/decision-$opt.md" "$STEP_LIMIT" -- \
     "$PY" benchmarks/decision.py --device "$DEVICE" --presets "${presets[@]}" \
       --repeats "$REPEATS" "${variant_args[@]}" "${flags[@]}" --out "$OUT/decision-$opt.md"
 done
@@ -113,14 +127,14 @@ done
 read -r -a batch_robots <<< "$BATCH_ROBOTS"
 for preset in "${presets[@]}"; do
   rm -f "$OUT/batch-$preset.md"
-  step "batch-$preset" "$OUT/batch-$preset.md" -- \
+  step "batch-$preset" "$OUT/batch-$preset.md" "$STEP_LIMIT" -- \
     "$PY" benchmarks/batch.py --device "$DEVICE" --preset "$preset" \
       --robots "${batch_robots[@]}" --out "$OUT/batch-$preset.md"
 done
 
 read -r -a robots <<< "$FLEET_ROBOTS"
 rm -f "$OUT/fleet-$FLEET_PRESET/table.md"
-step "fleet-$FLEET_PRESET" "$OUT/fleet-$FLEET_PRESET/table.md" -- \
+step "fleet-$FLEET_PRESET" "$OUT/fleet-$FLEET_PRESET/table.md" "$FLEET_LIMIT" -- \
   "$PY" benchmarks/fleet.py --device "$DEVICE" --preset "$FLEET_PRESET" --robots "${robots[@]}" \
     --seconds "$FLEET_SECONDS" --warmup "$FLEET_WARMUP" --out "$OUT/fleet-$FLEET_PRESET" \
     --logs "$LOGS/fleet-$FLEET_PRESET"

@@ -21,8 +21,10 @@ def test_gpu_script_runs_on_cpu_with_tiny_sizes(tmp_path):
         ["bash", str(ROOT / "benchmarks" / "gpu.sh"), "--device", "cpu", "--presets", "tiny",
          "--repeats", "1", "--options", "plain", "--variants", "new", "--batch-robots", "1 2",
          "--fleet-preset", "tiny",
-         "--fleet-robots", "1", "--fleet-seconds", "2", "--fleet-warmup", "30", "--out",
-         str(out)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+         "--fleet-robots", "1", "--fleet-seconds", "2", "--fleet-warmup", "30",
+         # a loaded 2-core machine: the limits that fit a GPU's 10-minute call are too tight here
+         "--step-limit", "600", "--budget", "1500", "--out", str(out)],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1500)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     decision = (out / "decision-plain.md").read_text()
     assert "| tiny | new | 1×2 | 64 |" in decision
