@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> None:
         first_total = None
         for variant in args.variants:
             stride = VARIANTS[variant][1]
-            if stride not in built:
+            if stride not in built or args.compile:  # FLOPs are counted before compiling
                 built[stride] = build(preset, device, stride)
             wm, feature, policy = built[stride]
             with torch.inference_mode():
@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None) -> None:
                     decision(wm, feature, policy, M, N, device, variant=variant)
             gflop = counter.get_total_flops() / 1e9
             if args.compile:
-                built[stride] = wm, feature, policy = (*compiled(wm, feature, device), policy)
+                wm, feature = compiled(wm, feature, device)
                 for _ in range(3):  # compile, then record the graphs
                     decision(wm, feature, policy, M, N, device, variant=variant, bf16=args.bf16)
             elif args.bf16:
