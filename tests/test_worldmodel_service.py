@@ -105,3 +105,41 @@ def test_bad_requests_are_answered_with_errors_and_the_service_keeps_serving(wm_
         assert step == -1 and time.monotonic() < deadline
         time.sleep(0.1)
     assert svc.thread.is_alive()
+
+
+def test_with_an_outcome_model_the_extrinsic_and_bump_terms_are_its_own(zenoh_pair):
+    """Over real Zenoh: epistemic from the world model's belief, extrinsic and bump from the
+    outcome model on the belief's last two frames, the not-yet-folded prefix rolled first."""
+    import torch
+
+    from aifnav.models.worldmodel.config import OutcomeConfig
+    from aifnav.models.worldmodel.engine import Engine
+    from aifnav.models.worldmodel.outcome import OutcomeModel
+
+    a, b, _ = zenoh_pair
+    base = _engine()
+    torch.manual_seed(3)
+    outcome = OutcomeModel(OutcomeConfig(channels=(4, 4), hidden=16, action_embed=4,
+                                         pool_hw=(2, 2), feature_dim=base.feature_net.cfg.out_dim))
+    engine = Engine(base.model, base.feature_net, torch.device("cpu"), outcome=outcome)
+    svc = WorldModelService(a, engine, ["tb4"], engine.kind).start()
+    try:
+        wait_alive(b, protocol.key_alive("tb4", "worldmodel", "*"))
+        b.put(protocol.key_goal(), protocol.Goal(image=protocol.Image.from_array(
+            _rgb(99), "png")).encode())
+        b.put(protocol.key_episode(), protocol.Episode(episode=1).encode())
+        for k in range(3):
+            b.put(protocol.key_obs(), _obs(k).encode(), congestion_control=BLOCK)
+        prefix = np.array([[0.3, 0.0], [0.2, 0.5], [0.1, -0.5]], np.float32)
+        # the belief holds step 2; the prefix's actions follow step 1, so one is already folded
+        rep = _efe(b, min_belief_step=1, episode=1, prefix=prefix)
+        assert rep.belief_step == 2
+        cand = np.full((3, 64, 2), 0.1, np.float32)
+        goal = engine.feature(_rgb(99))
+        ext, bump = engine.outcome_terms([_rgb(1), _rgb(2)], cand, goal, prefix[1:])
+        assert np.allclose(rep.extrinsic, ext, atol=1e-5) and np.allclose(rep.bump, bump,
+                                                                          atol=1e-5)
+        epi = engine.efe(svc.robots["tb4"].belief, cand, goal, 2, 2, 11, prefix[1:])[0]
+        assert np.allclose(rep.epistemic, epi, atol=1e-5)
+    finally:
+        svc.close()
