@@ -45,17 +45,23 @@ def _request(k: int, **kw) -> protocol.EfeRequest:
 
 
 class Recording:
-    """Wraps ``engine.efe_many``: records which robots' calls each pass held; the first pass
-    takes ``hold_s`` (a slow model), so requests sent meanwhile arrive together."""
+    """Wraps ``engine.efe_many``: records the candidate counts of each pass's calls; the first
+    pass (a slow model) lasts until ``svc`` counts ``loads`` queries queued per robot, so the
+    requests sent meanwhile are all there, together, when it ends (whatever the machine's load)."""
 
-    def __init__(self, engine, hold_s: float = 0.0) -> None:
-        self.real, self.hold_s, self.passes = engine.efe_many, hold_s, []
-        engine.efe_many = self
+    def __init__(self, svc, loads: dict[str, int]) -> None:
+        self.svc, self.loads, self.passes = svc, loads, []
+        self.real = svc.engine.efe_many
+        svc.engine.efe_many = self
 
     def __call__(self, calls, with_bump=False):
         self.passes.append([len(c.candidates) for c in calls])
         if len(self.passes) == 1:
-            time.sleep(self.hold_s)
+            deadline = time.monotonic() + 20.0
+            while any(self.svc._load[r] < k for r, k in self.loads.items()):
+                assert time.monotonic() < deadline, (self.svc._load, self.loads)
+                time.sleep(0.02)
+            time.sleep(0.05)  # counted just before it is queued
         return self.real(calls, with_bump=with_bump)
 
 
@@ -93,7 +99,7 @@ def _ask(b, robot, req, out, timeout=20.0):
 def test_efe_requests_that_arrive_together_are_one_batch_and_equal_each_robot_alone(fleet):
     svc, engine, b = fleet
     # the first pass (r3 alone) is slow; r0–r2 ask meanwhile and are answered by one pass
-    rec = Recording(engine, hold_s=1.0)
+    rec = Recording(svc, {"r0": 1, "r1": 1, "r2": 1})
     got: dict = {}
     threads = [_ask(b, "r3", _request(3, min_belief_step=2), got)]
     time.sleep(0.3)
@@ -118,9 +124,9 @@ def test_efe_requests_that_arrive_together_are_one_batch_and_equal_each_robot_al
 
 def test_a_flooding_robot_takes_one_slot_a_pass_and_starves_nobody(fleet):
     svc, engine, b = fleet
-    rec = Recording(engine, hold_s=1.0)
+    rec = Recording(svc, {"r0": 7, "r1": 1, "r2": 1})
     got: dict = {}
-    threads = [_ask(b, "r0", _request(0), got)]  # holds the worker for a second
+    threads = [_ask(b, "r0", _request(0), got)]  # holds the worker until all have come
     time.sleep(0.3)
     threads += [_ask(b, "r0", _request(0), got) for _ in range(6)]  # r0 floods
     time.sleep(0.2)
@@ -135,7 +141,7 @@ def test_a_flooding_robot_takes_one_slot_a_pass_and_starves_nobody(fleet):
 
 def test_a_bad_request_in_a_batch_fails_alone_and_the_service_keeps_serving(fleet):
     svc, engine, b = fleet
-    rec = Recording(engine, hold_s=1.0)
+    rec = Recording(svc, {"r0": 1, "r1": 1, "r2": 1})
     real = rec.real
 
     def fussy(calls, with_bump=False):
@@ -163,17 +169,24 @@ def test_a_bad_request_in_a_batch_fails_alone_and_the_service_keeps_serving(flee
     assert svc.thread.is_alive() and not any(svc._load.values()), svc._load
 
 
-def test_policy_serves_a_fleet_in_one_batched_pass_equal_to_each_robot_alone(zenoh_pair):
+def test_policy_serves_a_fleet_in_one_batched_pass_equal_to_each_robot_alone(zenoh_pair,
+                                                                            monkeypatch):
+    from services.policy import service
 
     a, b, _ = zenoh_pair
     torch.manual_seed(0)
     policy = POLICIES["diffusion"](model_config("diffusion", "tiny")).eval()
-    real, passes = policy.propose_batch, []
+    real, passes, arrived = policy.propose_batch, [], []
+    put = service.ProposeQueue.put
+    monkeypatch.setattr(service.ProposeQueue, "put",
+                        lambda self, robot, q: (put(self, robot, q), arrived.append(robot)))
 
     def recording(calls):
         passes.append(len(calls))
-        if len(passes) == 1:
-            time.sleep(1.0)  # a slow first pass: the other robots' requests arrive together
+        deadline = time.monotonic() + 20.0
+        while len(passes) == 1 and len(arrived) < 4:  # a slow first pass: the others come
+            assert time.monotonic() < deadline, arrived
+            time.sleep(0.02)
         return real(calls)
 
     policy.propose_batch = recording

@@ -65,7 +65,7 @@ def decode_call(payload: bytes) -> ProposeCall:
     return ProposeCall(images, req.past_actions, req.num_candidates, req.seed, req.n)
 
 
-class Waiting:
+class ProposeQueue:
     """Propose queries per robot, bounded; the fair pick of one batch (see the module doc)."""
 
     def __init__(self, robots: list[str]) -> None:
@@ -149,7 +149,7 @@ def serve(session, robots: str | list[str], policy, stop: transport.StopFlag,
     that robot's world model). Robots sharing a policy are batched together."""
     robots = [robots] if isinstance(robots, str) else list(robots)
     policies = policy if isinstance(policy, dict) else dict.fromkeys(robots, policy)
-    waiting = Waiting(robots)
+    waiting = ProposeQueue(robots)
     decls = []
     for r in robots:
         decls += [session.declare_queryable(protocol.key_propose(r),
