@@ -2,6 +2,8 @@
 
 import json
 
+import numpy as np
+
 from aifnav.eval.nav import load_done, summarize, table_markdown, trial_specs
 
 
@@ -54,3 +56,25 @@ def test_every_table_shows_the_bounds_beside_the_methods(tmp_path):
     assert [ln.split(" | ")[0] for ln in body] == [
         "| ours", f"| {BOUNDS['random']}", f"| {BOUNDS['oracle']}"]
     assert "| 100.0 |" in body[2] and "| 50.0 |" in body[0]
+
+
+def test_decision_arrays_keep_the_bump_term_when_every_decision_had_one():
+    from types import SimpleNamespace
+
+    from aifnav.eval.trial import decision_arrays
+
+    def rep(n):
+        return {"n": n, "step": 32 * n, "chosen": 1, "precision": 0.1, "G": [0.0, 1.0],
+                "pose": [1.0, 2.0, 0.0]}
+
+    def terms(bump):
+        z = np.zeros((2, 4), np.float32)
+        return {"candidates": np.zeros((2, 6, 2)), "epistemic": z, "extrinsic": z,
+                "bump": None if bump is None else z + bump}
+
+    with_bump = decision_arrays(SimpleNamespace(reports=[rep(0), rep(1)],
+                                                terms=[terms(0.5), terms(4.6)]))
+    assert with_bump["bump"].shape == (2, 2, 4) and with_bump["bump"][1, 0, 0] == np.float32(4.6)
+    without = decision_arrays(SimpleNamespace(reports=[rep(0), rep(1)],
+                                              terms=[terms(None), terms(0.5)]))
+    assert "bump" not in without and without["extrinsic"].shape == (2, 2, 4)

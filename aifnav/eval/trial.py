@@ -60,7 +60,8 @@ class TrialResult:
 def decision_arrays(result: TrialResult) -> dict[str, np.ndarray]:
     """Every decision of a trial as arrays over decisions D: n, step, chosen (D,), pose (D, 3)
     (NaN where the path lacks the step), precision (D,), G (D, C), candidates (D, C, 2 + T_F, 2),
-    epistemic and extrinsic (D, C, T_F). Decisions of another shape (C or T_F) are left out."""
+    epistemic and extrinsic (D, C, T_F), and bump (D, C, T_F) when every kept decision had the
+    bump term in G. Decisions of another shape (C or T_F) are left out."""
     reps, terms = result.reports, result.terms
     if not reps:
         return {}
@@ -71,6 +72,8 @@ def decision_arrays(result: TrialResult) -> dict[str, np.ndarray]:
     out["pose"] = np.asarray([reps[k]["pose"] or [np.nan] * 3 for k in keep], np.float64)
     for key in ("candidates", "epistemic", "extrinsic"):
         out[key] = np.stack([np.asarray(terms[k][key], np.float32) for k in keep])
+    if all(terms[k].get("bump") is not None for k in keep):
+        out["bump"] = np.stack([np.asarray(terms[k]["bump"], np.float32) for k in keep])
     return out
 
 
@@ -181,7 +184,7 @@ def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, reco
                                   "plan_id": rep.plan.plan_id if rep.plan else "",
                                   "timings_ms": rep.timings_ms}
                 terms[rep.n] = {"candidates": rep.candidates, "epistemic": rep.epistemic,
-                                "extrinsic": rep.extrinsic}
+                                "extrinsic": rep.extrinsic, "bump": rep.bump}
             elif rep.status in ("waiting", "error"):
                 reason = rep.reason
         except (TimeoutError, RuntimeError) as exc:
