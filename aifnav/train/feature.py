@@ -33,7 +33,7 @@ from aifnav.data.windows import split_episodes
 from aifnav.models.worldmodel.config import FeatureConfig, FeatureTrainConfig
 from aifnav.models.worldmodel.feature import FeatureEncoder, feature_mse, odom_distance, spearman
 from aifnav.models.worldmodel.registry import count_parameters
-from aifnav.train.loop import TrainLoop, columns, parse_overrides, saved_configs
+from aifnav.train.loop import TrainLoop, columns, saved_configs, with_overrides
 
 log = logging.getLogger(__name__)
 
@@ -138,12 +138,8 @@ def run(args: argparse.Namespace) -> int:
         tcfg = presets.apply_preset(FeatureTrainConfig(), presets.FEATURE_TRAIN_PRESETS,
                                     args.preset)
         preset = args.preset
-    overrides = getattr(args, "overrides", [])
-    if overrides and not resume:
-        model_set, train_set = parse_overrides(overrides, FeatureConfig.model_fields,
-                                               FeatureTrainConfig.model_fields)
-        cfg = FeatureConfig.model_validate({**cfg.model_dump(), **model_set})
-        tcfg = FeatureTrainConfig.model_validate({**tcfg.model_dump(), **train_set})
+    if not resume:
+        cfg, tcfg = with_overrides(getattr(args, "overrides", []), cfg, tcfg)
     if args.updates is not None:
         tcfg = tcfg.model_copy(update={"updates": args.updates})
     if tcfg.objective == "reach" and cfg.distance != "l2":

@@ -274,3 +274,14 @@ def parse_overrides(items: list[str], model_fields, train_fields) -> tuple[dict,
             raise ValueError(f"--set field must be a world-model or trainer config field, "
                              f"got {key!r}")
     return model, train
+
+
+def with_overrides(items: list[str], cfg, tcfg):
+    """(model config, trainer config) with ``--set FIELD=VALUE`` items applied to whichever of
+    the two has the field, each re-validated."""
+    model_set, train_set = parse_overrides(items, type(cfg).model_fields, type(tcfg).model_fields)
+    if model_set:
+        cfg = type(cfg).model_validate({**cfg.model_dump(), **model_set})
+    if train_set:
+        tcfg = type(tcfg).model_validate({**tcfg.model_dump(), **train_set})
+    return cfg, tcfg

@@ -33,7 +33,7 @@ from aifnav.models.checkpoint import load_feature
 from aifnav.models.worldmodel.config import OutcomeConfig, OutcomeTrainConfig
 from aifnav.models.worldmodel.outcome import OutcomeModel
 from aifnav.models.worldmodel.registry import count_parameters
-from aifnav.train.loop import TrainLoop, columns, parse_overrides, saved_configs
+from aifnav.train.loop import TrainLoop, columns, saved_configs, with_overrides
 
 log = logging.getLogger(__name__)
 
@@ -150,11 +150,7 @@ def run(args: argparse.Namespace) -> int:
         info, cfg, tcfg = saved_configs(out, OutcomeConfig, OutcomeTrainConfig)
     else:
         cfg, tcfg = OutcomeConfig(), OutcomeTrainConfig()
-        if getattr(args, "overrides", []):
-            m, t = parse_overrides(args.overrides, OutcomeConfig.model_fields,
-                                   OutcomeTrainConfig.model_fields)
-            cfg = OutcomeConfig.model_validate({**cfg.model_dump(), **m})
-            tcfg = OutcomeTrainConfig.model_validate({**tcfg.model_dump(), **t})
+        cfg, tcfg = with_overrides(getattr(args, "overrides", []), cfg, tcfg)
     if args.updates is not None:
         tcfg = tcfg.model_copy(update={"updates": args.updates})
     feature = load_feature(args.feature)

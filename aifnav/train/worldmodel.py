@@ -38,7 +38,7 @@ from aifnav.models.worldmodel.config import (
     world_model_config,
 )
 from aifnav.models.worldmodel.registry import WORLD_MODELS, build_world_model, count_parameters
-from aifnav.train.loop import TrainLoop, columns, parse_overrides, saved_configs
+from aifnav.train.loop import TrainLoop, columns, saved_configs, with_overrides
 
 log = logging.getLogger(__name__)
 
@@ -151,12 +151,7 @@ def run(args: argparse.Namespace) -> int:
                                     args.preset)
     if args.updates is not None:
         tcfg = tcfg.model_copy(update={"updates": args.updates})
-    model_set, train_set = parse_overrides(getattr(args, "set", []), WorldModelConfig.model_fields,
-                                           WorldModelTrainConfig.model_fields)
-    if model_set:
-        cfg = WorldModelConfig.model_validate({**cfg.model_dump(), **model_set})
-    if train_set:
-        tcfg = WorldModelTrainConfig.model_validate({**tcfg.model_dump(), **train_set})
+    cfg, tcfg = with_overrides(getattr(args, "set", []), cfg, tcfg)
     if cfg.feature_head and not tcfg.feature_checkpoint:
         raise ValueError(f"feature_head={cfg.feature_head} needs a feature_checkpoint "
                          f"(--set feature_checkpoint=models/feature), got None")
