@@ -139,7 +139,10 @@ def test_with_an_outcome_model_the_extrinsic_and_bump_terms_are_its_own(zenoh_pa
         ext, bump = engine.outcome_terms([_rgb(1), _rgb(2)], cand, goal, prefix[1:])
         assert np.allclose(rep.extrinsic, ext, atol=1e-5) and np.allclose(rep.bump, bump,
                                                                           atol=1e-5)
-        epi = engine.efe(svc.robots["tb4"].belief, cand, goal, 2, 2, 11, prefix[1:])[0]
+        # the same world model without the outcome model gives the same epistemic term
+        epi = base.efe(svc.robots["tb4"].belief, cand, goal, 2, 2, 11, prefix[1:])[0]
         assert np.allclose(rep.epistemic, epi, atol=1e-5)
+        with pytest.raises(ValueError, match="needs an observation"):
+            engine.efe(engine.initial(), cand, goal, 2, 2, 11)  # no frames
     finally:
         svc.close()

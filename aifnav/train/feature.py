@@ -138,7 +138,6 @@ def run(args: argparse.Namespace) -> int:
         tcfg = presets.apply_preset(FeatureTrainConfig(), presets.FEATURE_TRAIN_PRESETS,
                                     args.preset)
         preset = args.preset
-    if not resume:
         cfg, tcfg = with_overrides(getattr(args, "overrides", []), cfg, tcfg)
     if args.updates is not None:
         tcfg = tcfg.model_copy(update={"updates": args.updates})

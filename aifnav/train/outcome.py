@@ -147,10 +147,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     resume = args.resume and (out / "config.json").is_file()
     if resume:
-        info, cfg, tcfg = saved_configs(out, OutcomeConfig, OutcomeTrainConfig)
+        _, cfg, tcfg = saved_configs(out, OutcomeConfig, OutcomeTrainConfig)
     else:
-        cfg, tcfg = OutcomeConfig(), OutcomeTrainConfig()
-        cfg, tcfg = with_overrides(getattr(args, "overrides", []), cfg, tcfg)
+        cfg, tcfg = with_overrides(getattr(args, "overrides", []), OutcomeConfig(),
+                                   OutcomeTrainConfig())
     if args.updates is not None:
         tcfg = tcfg.model_copy(update={"updates": args.updates})
     feature = load_feature(args.feature)

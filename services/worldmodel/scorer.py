@@ -32,7 +32,7 @@ import zenoh
 from aifnav import protocol, transport
 from aifnav.episodes import EpisodeGate
 from aifnav.eval.bounds import BOUNDS, Decision, build_bound
-from services.worldmodel.worker import EfeWorker, Waiting
+from services.worldmodel.worker import EfeWorker, Waiting, read
 
 log = logging.getLogger("aifnav.bound")
 
@@ -96,12 +96,10 @@ class BoundService(EfeWorker):
         return self.gate, self.step
 
     def _on_obs(self, robot: str, sample: zenoh.Sample) -> None:
-        try:
-            obs = protocol.decode(protocol.Observation, transport.payload_bytes(sample))
-            image = obs.image.to_array("obs.image") if self.engine is not None else None
-        except protocol.ProtocolError as exc:
-            log.error("dropped malformed observation: %s", exc)
+        got = read(protocol.Observation, sample, "observation", image=self.engine is not None)
+        if got is None:
             return
+        obs, image = got
         seen = self.gate.on_obs(obs.episode)
         if seen == "stale":
             return
@@ -112,24 +110,20 @@ class BoundService(EfeWorker):
         self.step = obs.step
 
     def _on_goal(self, robot: str, sample) -> None:
-        try:
-            goal = (sample if isinstance(sample, protocol.Goal)
-                    else protocol.decode(protocol.Goal, transport.payload_bytes(sample)))
-            image = goal.image.to_array("goal.image")
-        except protocol.ProtocolError as exc:
-            log.error("dropped malformed goal: %s", exc)
+        got = read(protocol.Goal, sample, "goal", image=True)
+        if got is None:
             return
+        goal, image = got
         if self.engine is not None:
             self.goal_feature = self.engine.feature(image)
         self.goal = goal
         log.info("goal set: %s (truth %s)", goal.name or "(unnamed)", goal.truth)
 
     def _on_episode(self, robot: str, sample: zenoh.Sample) -> None:
-        try:
-            ep = protocol.decode(protocol.Episode, transport.payload_bytes(sample))
-        except protocol.ProtocolError as exc:
-            log.error("dropped malformed episode message: %s", exc)
+        got = read(protocol.Episode, sample, "episode message")
+        if got is None:
             return
+        ep = got[0]
         if self.gate.on_episode(ep.episode):
             self.step = -1
             if self.engine is not None:

@@ -31,7 +31,7 @@ from aifnav import protocol, transport
 from aifnav.episodes import EpisodeGate
 from aifnav.models.worldmodel.engine import EfeCall, Engine
 from aifnav.models.worldmodel.registry import WORLD_MODELS
-from services.worldmodel.worker import EfeWorker, Waiting
+from services.worldmodel.worker import EfeWorker, Waiting, read
 
 log = logging.getLogger("aifnav.worldmodel")
 
@@ -114,12 +114,10 @@ class WorldModelService(EfeWorker):
 
     def _on_obs(self, robot: str, sample: zenoh.Sample) -> None:
         state = self.robots[robot]
-        try:
-            obs = protocol.decode(protocol.Observation, transport.payload_bytes(sample))
-            image = obs.image.to_array("obs.image")
-        except protocol.ProtocolError as exc:
-            log.error("dropped malformed observation: %s", exc)
+        got = read(protocol.Observation, sample, "observation", image=True)
+        if got is None:
             return
+        obs, image = got
         seen = state.gate.on_obs(obs.episode)
         if seen == "stale":
             return
@@ -134,24 +132,20 @@ class WorldModelService(EfeWorker):
 
     def _on_goal(self, robot: str, sample) -> None:
         state = self.robots[robot]
-        try:
-            goal = (sample if isinstance(sample, protocol.Goal)
-                    else protocol.decode(protocol.Goal, transport.payload_bytes(sample)))
-            image = goal.image.to_array("goal.image")
-        except protocol.ProtocolError as exc:
-            log.error("dropped malformed goal: %s", exc)
+        got = read(protocol.Goal, sample, "goal", image=True)
+        if got is None:
             return
+        goal, image = got
         state.goal_feature, state.goal_name = self.engine.feature(image), goal.name
         state.goal = goal
         log.info("goal set for %s: %s", robot, goal.name or "(unnamed)")
 
     def _on_episode(self, robot: str, sample: zenoh.Sample) -> None:
         state = self.robots[robot]
-        try:
-            ep = protocol.decode(protocol.Episode, transport.payload_bytes(sample))
-        except protocol.ProtocolError as exc:
-            log.error("dropped malformed episode message: %s", exc)
+        got = read(protocol.Episode, sample, "episode message")
+        if got is None:
             return
+        ep = got[0]
         if state.gate.on_episode(ep.episode):
             state.belief, state.step, state.frames = self.engine.initial(), -1, []
 
@@ -174,7 +168,8 @@ class WorldModelService(EfeWorker):
         prefix = req.prefix
         if prefix is not None:  # the belief may already hold some of its steps
             prefix = prefix[max(0, state.step - req.min_belief_step):]
-        return EfeCall(state.belief, req.candidates, goal_feature, req.M, req.N, req.seed, prefix)
+        return EfeCall(state.belief, req.candidates, goal_feature, req.M, req.N, req.seed, prefix,
+                       state.frames)
 
     def serve(self, batch: list[tuple[str, Waiting]]) -> None:
         """One batched rollout for the batch; a batch that fails is served one by one, so a bad
@@ -200,9 +195,6 @@ class WorldModelService(EfeWorker):
                     log.exception("EFE failed")
                     self.fail(robot, w, exc)
             return
-        if self.engine.outcome is not None:
-            results = [self._outcome(robot, c, terms) for (robot, _, c), terms
-                       in zip(calls, results, strict=True)]
         ms = (time.perf_counter() - t0) * 1e3
         for (robot, w, _), (epistemic, extrinsic, bump) in zip(calls, results, strict=True):
             try:  # e.g. terms that overflowed: that request fails, the others are answered
@@ -215,19 +207,6 @@ class WorldModelService(EfeWorker):
             self.answer(robot, w, reply)
         log.debug("EFE of %d robots (%d candidates) in %.0f ms", len(calls),
                   sum(len(c.candidates) for _, _, c in calls), ms)
-
-
-    def _outcome(self, robot: str, call: EfeCall, terms: tuple) -> tuple:
-        """The world model's epistemic term with the extrinsic and bump terms read from the
-        outcome model, from the frames of the belief's last two steps (the first frame of an
-        episode stands for both)."""
-        frames = self.robots[robot].frames
-        if not frames:
-            raise ValueError("EfeRequest: the outcome model needs an observation first, "
-                             "got none this episode")
-        ext, bump = self.engine.outcome_terms(frames[-2:] if len(frames) > 1 else frames * 2,
-                                              call.candidates, call.goal_feature, call.prefix)
-        return terms[0], ext, bump
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:

@@ -28,10 +28,22 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from aifnav import protocol
+from aifnav import protocol, transport
 from aifnav.episodes import EpisodeGate
 
 log = logging.getLogger("aifnav.worker")
+
+
+def read(cls, sample, what: str, image: bool = False):
+    """(message, its image as an array or None) from a sample, or a message already decoded
+    (a recovered goal); None when malformed, logged as a dropped ``what``."""
+    try:
+        msg = sample if isinstance(sample, cls) else protocol.decode(
+            cls, transport.payload_bytes(sample))
+        return msg, msg.image.to_array(f"{cls.kind}.image") if image else None
+    except protocol.ProtocolError as exc:
+        log.error("dropped malformed %s: %s", what, exc)
+        return None
 
 WAIT_S = 30.0  # an EFE query waits this long for its observation step
 

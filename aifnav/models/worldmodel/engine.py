@@ -47,6 +47,9 @@ class EfeCall(NamedTuple):
     N: int
     seed: int | None
     prefix: np.ndarray | None = None  # (P, 2)
+    # the camera frames of the belief's last two steps, oldest first: what an engine with an
+    # outcome model reads the extrinsic and bump terms from (one frame stands for both)
+    frames: list[np.ndarray] | None = None
 
 
 def pick_device(device: str) -> torch.device:
@@ -123,15 +126,17 @@ class Engine:
 
     @torch.inference_mode()
     def efe(self, belief, candidates: np.ndarray, goal_feature: torch.Tensor, M: int, N: int,
-            seed: int | None, prefix: np.ndarray | None = None, with_bump: bool = False
+            seed: int | None, prefix: np.ndarray | None = None,
+            frames: list[np.ndarray] | None = None, with_bump: bool = False
             ) -> tuple[np.ndarray, ...]:
         """Per-step epistemic and extrinsic terms of (n, T_F, 2) candidates → two (n, T_F).
 
         ``prefix`` (P, 2): actions executed before the candidates start (the rest of a running
         plan); every candidate imagines them first, and their steps are not returned.
+        ``frames``: the belief's last two camera frames, which an outcome model reads.
         ``with_bump``: a third, the bump modality's term (n, T_F), None without a bump head.
         """
-        call = EfeCall(belief, candidates, goal_feature, M, N, seed, prefix)
+        call = EfeCall(belief, candidates, goal_feature, M, N, seed, prefix, frames)
         return self.efe_many([call], with_bump)[0]
 
     @torch.inference_mode()
@@ -140,12 +145,23 @@ class Engine:
         """:meth:`efe` of several requests (several robots' beliefs) in one batched rollout
         (``imagine.efe_terms_batch``); each result equals that call alone up to float rounding."""
         jobs, spans = zip(*(self._job(c) for c in calls), strict=True) if calls else ((), ())
-        results = efe_terms_batch(self.model, self.feature_net, list(jobs), with_bump=True)
+        outcome = self.outcome is not None
+        if outcome and any(not c.frames for c in calls):
+            raise ValueError("EfeRequest: the outcome model needs an observation first, "
+                             "got none this episode")
+        # with an outcome model the world model answers the epistemic term only: its f and bump
+        # passes would be thrown away
+        results = efe_terms_batch(self.model, self.feature_net, list(jobs),
+                                  with_bump=not outcome, with_extrinsic=not outcome)
         out = []
-        for terms, (p, steps, pending) in zip(results, spans, strict=True):
+        for call, terms, (p, steps, pending) in zip(calls, results, spans, strict=True):
             got = tuple(None if x is None else
                         to_control_steps(x, self.stride, p + steps, pending)[:, p:].cpu().numpy()
                         for x in terms)
+            if outcome:
+                frames = call.frames[-2:] if len(call.frames) > 1 else call.frames * 2
+                got = (got[0], *self.outcome_terms(frames, call.candidates, call.goal_feature,
+                                                   call.prefix))
             out.append(got if with_bump else got[:2])
         return out
 

@@ -120,8 +120,8 @@ def _rows(u: torch.Tensor, n: int, m: int, k: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True
-                    ) -> list[tuple[torch.Tensor, ...]]:
+def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
+                    with_extrinsic: bool = True) -> list[tuple[torch.Tensor, ...]]:
     """The EFE terms of several requests (several robots) in one batched rollout.
 
     Every job keeps its own belief, goal, M × N and noise, so each result equals
@@ -129,7 +129,8 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True
     differ in T: they are stacked longest first, and at step τ only the rows of the jobs still
     running (a prefix of the batch) are stepped, so no padded step is computed.
     Returns, in the order given, (epistemic (n, T), extrinsic (n, T), bump (n, T) or None;
-    None also when not ``with_bump``).
+    None also when not ``with_bump``). ``with_extrinsic`` False: the extrinsic term is not
+    computed (zeros), for a caller that reads it elsewhere (the outcome model).
     """
     if not jobs:
         return []
@@ -176,8 +177,9 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True
         o_hat = model.decode(imagined).clamp(0.0, 1.0)                           # (5)
         post_l = model.posterior(pred, model.encode(o_hat))                      # (6)
         per_row[0, :r, t] = kl_categorical(post_l, prior_l)
-        f_hat = model.feature_head(imagined.features()) if from_head else feature(o_hat)
-        per_row[1, :r, t] = feature.distance(f_hat, goal[:r])
+        if with_extrinsic:
+            f_hat = model.feature_head(imagined.features()) if from_head else feature(o_hat)
+            per_row[1, :r, t] = feature.distance(f_hat, goal[:r])
         if bumps:
             per_row[2, :r, t] = bump_surprise(model, imagined)
         b = pred._replace(s_l=sample_st(post_l, u_post[t, :r]))
