@@ -8,9 +8,21 @@ output on the recorded frames, computed once at start) and the bumper flags of s
 without contact and the careless-operator data with contacts); the last ``held_out`` episodes of
 each are held out.
 
+``--counterfactual DIR …`` adds the policy's own candidates driven from sampled poses
+(``aifnav collect outcomes``): each of their episodes is one decision's candidate, o_{t−1}, o_t and
+the T steps it led to. A fraction ``counterfactual_fraction`` of every batch comes from them (they
+are few windows beside the roaming data's, and they are the questions a decision asks), and the
+last ``counterfactual_held_out`` candidate episodes of each are held out. ``--init DIR`` starts from
+a trained outcome checkpoint (weights and optimizer state) with the step count at 0.
+
 Held-out metrics at horizons 8 / 32 / 64: ``feat_ratio_k`` = MSE(f̂_k, f(o_{t+k})) divided by
 the MSE of predicting no change, f(o_t) (< 1: it knows where the commands take the robot), and
-``bump_auc``: the area under the ROC of p̂ against the recorded bumps (0.5 = chance).
+``bump_auc``: the area under the ROC of p̂ against the recorded bumps (0.5 = chance). On held-out
+counterfactual decisions, what a decision needs (``cf_*``): ``cf_bump_rank``, the within-decision
+Spearman of the mean predicted bump against the candidates' true bumped steps; ``cf_ext_rank``,
+the same for the extrinsic term (f's distance to the f of another held-out end frame, predicted
+against true); and ``cf_pick_blocked``, the true bumped fraction of the candidate with the least
+predicted bump (beside ``cf_random_blocked`` and ``cf_least_blocked``, its bounds).
 """
 
 from __future__ import annotations
@@ -29,8 +41,9 @@ from tqdm import tqdm
 
 from aifnav.data.dataset import Dataset
 from aifnav.data.windows import split_episodes
-from aifnav.models.checkpoint import load_feature
+from aifnav.models.checkpoint import load_feature, load_optimizer, load_state
 from aifnav.models.worldmodel.config import OutcomeConfig, OutcomeTrainConfig
+from aifnav.models.worldmodel.feature import spearman
 from aifnav.models.worldmodel.outcome import OutcomeModel
 from aifnav.models.worldmodel.registry import count_parameters
 from aifnav.train.loop import TrainLoop, columns, saved_configs, with_overrides
@@ -38,14 +51,20 @@ from aifnav.train.loop import TrainLoop, columns, saved_configs, with_overrides
 log = logging.getLogger(__name__)
 
 HORIZONS = (8, 32, 64)
+CF_METRICS = ["cf_feat_ratio_32", "cf_bump_auc", "cf_bump_rank", "cf_ext_rank",
+              "cf_pick_blocked", "cf_random_blocked", "cf_least_blocked"]
 CSV_FIELDS = ["step", "loss", "feature", "bump", *[f"feat_ratio_{k}" for k in HORIZONS],
-              "bump_auc", "seconds"]
+              "bump_auc", *CF_METRICS, "seconds"]
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", nargs="+", required=True, help="dataset directories")
     parser.add_argument("--feature", default="models/feature", help="feature encoder f")
     parser.add_argument("--out", required=True, help="checkpoint directory")
+    parser.add_argument("--counterfactual", nargs="*", default=[],
+                        help="datasets of driven candidates (aifnav collect outcomes)")
+    parser.add_argument("--init", default=None,
+                        help="start from this outcome checkpoint's weights and optimizer state")
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--updates", type=int, default=None)
     parser.add_argument("--threads", type=int, default=1)
@@ -63,6 +82,7 @@ class Source:
     features: np.ndarray  # (N, D) f(o)
     train: np.ndarray  # (E, 2) spans
     held: np.ndarray  # (E', 2) spans
+    candidates: int = 1  # consecutive episodes that are one decision's candidates
 
 
 @torch.inference_mode()
@@ -82,7 +102,7 @@ def open_sources(paths, feature, hw, held_out: int) -> list[Source]:
         train, held = split_episodes(ds, held_out)
         sources.append(Source(frames, ds.actions, ds.bumps.astype(np.float32),
                               features_of(feature, frames), ds.episodes[train],
-                              ds.episodes[held]))
+                              ds.episodes[held], int(ds.meta.get("candidates", 1))))
     return sources
 
 
@@ -116,6 +136,14 @@ def batch(sources: list[Source], picks, horizon: int):
             torch.from_numpy(np.stack(bumps)), torch.from_numpy(np.stack(now)))
 
 
+def mixed_batch(sources, cf_sources, n: int, horizon: int, fraction: float, rng):
+    """``batch`` of n windows, round(fraction · n) of them from the counterfactual sources."""
+    k = int(round(fraction * n)) if cf_sources else 0
+    parts = [batch(s, draw(s, m, horizon, rng), horizon)
+             for s, m in ((sources, n - k), (cf_sources, k)) if m > 0]
+    return tuple(torch.cat(ts) for ts in zip(*parts, strict=True)) if len(parts) > 1 else parts[0]
+
+
 def auc(score: np.ndarray, label: np.ndarray) -> float:
     """ROC area by the rank-sum (Mann–Whitney) identity; NaN without both classes."""
     pos = label > 0.5
@@ -142,6 +170,42 @@ def evaluate(model, sources, picks, horizon: int) -> dict:
     return res
 
 
+@torch.inference_mode()
+def evaluate_counterfactual(model, feature, sources: list[Source], horizon: int) -> dict:
+    """The ``cf_*`` metrics over every held-out candidate episode (module docstring)."""
+    model.eval()
+    picks = [(i, int(a) + 1) for i, s in enumerate(sources) for a in s.held[:, 0]]
+    x, a, f, b, now = batch(sources, picks, horizon)
+    f_hat, logit = model(x, a)
+    model.train()
+    k = min(32, horizon) - 1
+    res = {"cf_feat_ratio_32": float((f_hat[:, k] - f[:, k]).pow(2).mean()
+                                     / (now - f[:, k]).pow(2).mean().clamp_min(1e-12)),
+           "cf_bump_auc": auc(logit.flatten().numpy(), b.flatten().numpy())}
+    p_bump, blocked = torch.sigmoid(logit).mean(1).numpy(), b.mean(1).numpy()
+    # Goals: the true end frame of a candidate of another decision (fixed permutation).
+    ends = f[:, -1]
+    goal = ends[np.random.default_rng(0).permutation(len(ends))]
+    bump_rank, ext_rank, pick, rand, least = [], [], [], [], []
+    start = 0
+    for s in sources:
+        c = s.candidates
+        for d in range(len(s.held) // c):
+            i = slice(start + d * c, start + (d + 1) * c)
+            bump_rank.append(spearman(p_bump[i], blocked[i]))
+            g = goal[start + d * c]  # one goal per decision, as in navigation
+            ext_rank.append(spearman(feature.distance(f_hat[i], g).mean(1).numpy(),
+                                     feature.distance(f[i], g).mean(1).numpy()))
+            pick.append(blocked[i][int(np.argmin(p_bump[i]))])
+            rand.append(blocked[i].mean())
+            least.append(blocked[i].min())
+        start += len(s.held)
+    res.update(cf_bump_rank=float(np.nanmean(bump_rank)), cf_ext_rank=float(np.nanmean(ext_rank)),
+               cf_pick_blocked=float(np.mean(pick)), cf_random_blocked=float(np.mean(rand)),
+               cf_least_blocked=float(np.mean(least)))
+    return res
+
+
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -159,6 +223,8 @@ def run(args: argparse.Namespace) -> int:
                          f"{tuple(feature.cfg.image_hw)} must match the outcome model's "
                          f"feature_dim {cfg.feature_dim} and image_hw {cfg.image_hw}")
     sources = open_sources(args.data, feature, cfg.image_hw, tcfg.held_out)
+    cf = getattr(args, "counterfactual", None) or []
+    cf_sources = open_sources(cf, feature, cfg.image_hw, tcfg.counterfactual_held_out)
     held = draw(sources, tcfg.eval_windows, tcfg.horizon,
                 np.random.default_rng([tcfg.seed, 10**9]), held=True)
 
@@ -167,19 +233,27 @@ def run(args: argparse.Namespace) -> int:
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
     meta = {"kind": "outcome", "model": cfg.model_dump(mode="json"),
             "train": tcfg.model_dump(mode="json"), "data": [str(d) for d in args.data],
+            "counterfactual": [str(d) for d in cf],
             "feature_checkpoint": str(args.feature), "parameters": count_parameters(model)}
     loop = TrainLoop(out, model, opt, meta, total=tcfg.updates, csv_fields=CSV_FIELDS,
-                     panels=columns(["loss", "feat_ratio_32", "bump_auc"]),
+                     panels=columns(["loss", "feat_ratio_32", "bump_auc",
+                                     *(["cf_bump_rank", "cf_pick_blocked"] if cf else [])]),
                      title="outcome model", desc="train outcome")
     if resume:
         loop.resume()
+    elif getattr(args, "init", None):
+        _, weights = load_state(args.init, "model")
+        model.load_state_dict(weights)
+        load_optimizer(args.init, opt)
+        meta["init"] = str(args.init)
+        log.info("initialised from %s", args.init)
 
     def one_update(step: int):
         rng = np.random.default_rng([tcfg.seed, step])
 
         def update():
-            x, a, f, b, _ = batch(sources, draw(sources, tcfg.batch_size, tcfg.horizon, rng),
-                                  tcfg.horizon)
+            x, a, f, b, _ = mixed_batch(sources, cf_sources, tcfg.batch_size, tcfg.horizon,
+                                        tcfg.counterfactual_fraction, rng)
             f_hat, logit = model(x, a)
             feat = (f_hat - f).pow(2).mean()
             bump = F.binary_cross_entropy_with_logits(logit, b)
@@ -195,6 +269,8 @@ def run(args: argparse.Namespace) -> int:
         nonlocal res
         if loop.step % tcfg.ckpt_every == 0 or last:
             res = evaluate(model, sources, held, tcfg.horizon)
+            if cf_sources:
+                res.update(evaluate_counterfactual(model, feature, cf_sources, tcfg.horizon))
             loop.rows[-1].update({k: f"{v:.4f}" for k, v in res.items()})
             loop.save(eval=res)
             log.info("update %d: held-out %s", loop.step, res)

@@ -247,6 +247,9 @@ class OutcomeTrainConfig(_Strict):
     horizon: int = Field(default=64, ge=1)  # T_F
     bump_weight: float = Field(default=1.0, ge=0.0)
     held_out: int = Field(default=1, ge=0)
+    # ``--counterfactual`` data (aifnav collect outcomes): share of each batch, held-out episodes
+    counterfactual_fraction: float = Field(default=0.5, ge=0.0, le=1.0)
+    counterfactual_held_out: int = Field(default=64, ge=0)
     eval_windows: int = Field(default=256, ge=1)
     ckpt_every: int = Field(default=500, ge=1)
     seed: int = 0
