@@ -59,6 +59,11 @@ METHODS: dict[str, StackSpec] = {
     "rssm": StackSpec(world_model="rssm"),
     "outcome": StackSpec(outcome=True),
     "outcome-extrinsic": StackSpec(outcome=True, mode="only-extrinsic"),
+    # the paper's ablations (Table III) of the stack with the outcome model
+    "outcome-rssm": StackSpec(world_model="rssm", outcome=True),
+    "outcome-gsp": StackSpec(policy="gsp", outcome=True),
+    "outcome-cem": StackSpec(policy="cem", outcome=True,
+                             extra={"selector": ["--propose-timeout", "900"]}),
     "gsp": StackSpec(policy="gsp"),
     "cem": StackSpec(policy="cem", extra={"selector": ["--propose-timeout", "900"]}),
     # the bounds (sim only): the same candidates and selector, scored by the sim's truth

@@ -205,6 +205,17 @@ def test_the_stack_starts_a_bound_in_the_world_models_place(tmp_path):
     assert all(cmd[-2:] == ["--lease-ms", "3000"] for cmd in leased.values())
 
 
+def test_the_outcome_ablations_swap_one_part_and_keep_the_outcome_model(tmp_path):
+    for name, part, value in (("outcome-rssm", "worldmodel", "rssm"),
+                              ("outcome-gsp", "policy", "gsp"), ("outcome-cem", "policy", "cem")):
+        cmds = Stack(METHODS[name].with_(models="M"), tmp_path).commands()
+        wm = cmds["worldmodel"]
+        assert wm[wm.index("--outcome") + 1] == "M/outcome", name
+        assert cmds[part][cmds[part].index("--model" if part == "worldmodel" else "--kind") + 1] \
+            == value, name
+    assert "--checkpoint" not in Stack(METHODS["outcome-cem"], tmp_path).commands()["policy"]
+
+
 # ------------------------------------------------------------------ one trial through eval nav
 
 

@@ -49,7 +49,7 @@ from services.client.service import open_client
 log = logging.getLogger("aifnav.eval.nav")
 
 METHODS = ("ours", "only-extrinsic", "only-epistemic", "rssm", "gsp", "cem", "outcome",
-           "outcome-extrinsic",
+           "outcome-extrinsic", "outcome-rssm", "outcome-gsp", "outcome-cem",
            "random", "oracle", "render", "render-extrinsic", "render-bump",
            "render-extrinsic-bump")
 # the bounds, as every table labels them (never methods: they read the sim's truth)
@@ -68,7 +68,7 @@ def trial_specs(setting: str, trials: int, seed: int = 0, method: str = "ours"):
     specs = []
     if setting == "main":
         cases = pt.CASES
-        if method == "cem":  # the paper ran CEM on the nine no-uncertainty cases only
+        if method in ("cem", "outcome-cem"):  # the paper ran CEM on the nine no-uncertainty cases
             cases = [c for c in cases if not c.exploration]
         for c in cases:
             s, g = pt.PATTERNS[c.start], pt.PATTERNS[c.goal]
