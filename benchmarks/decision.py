@@ -30,8 +30,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import multiprocessing as mp
+import os
+import resource
 import statistics
 import time
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -40,12 +44,14 @@ from torch.utils.flop_counter import FlopCounterMode
 from aifnav import presets
 from aifnav.atomic import write_text
 from aifnav.models import efe
+from aifnav.models.memory import retain_freed_memory
 from aifnav.models.policy.config import model_config
 from aifnav.models.policy.registry import POLICIES
-from aifnav.models.worldmodel.config import FeatureConfig, world_model_config
+from aifnav.models.worldmodel.config import FeatureConfig, OutcomeConfig, world_model_config
 from aifnav.models.worldmodel.engine import Engine
 from aifnav.models.worldmodel.feature import FeatureEncoder
 from aifnav.models.worldmodel.imagine import efe_terms
+from aifnav.models.worldmodel.outcome import OutcomeModel
 from aifnav.models.worldmodel.registry import build_world_model
 
 
@@ -76,7 +82,23 @@ def build(preset: str, device: torch.device, stride: int = 1):
     return wm, feature, policy
 
 
-VARIANTS = {"old": (False, 1), "new": (True, 1), "new, stride 4": (True, 4)}
+class Variant(NamedTuple):
+    """How one variant runs the EFE stage (the propose and select stages are the same code)."""
+
+    engine: bool  # through Engine.efe (else efe_terms on NCHW weights under no_grad)
+    chain: bool  # the engine's Chain (chain.py), else the modules one by one
+    retain: bool  # freed memory kept in the process (memory.py), else glibc's thresholds
+    stride: int = 1
+    outcome: bool = False  # an outcome model answers the extrinsic and bump terms
+
+
+VARIANTS = {
+    "old": Variant(False, False, False),
+    "session 3": Variant(True, False, False),
+    "new": Variant(True, True, True),
+    "new, outcome": Variant(True, True, True, outcome=True),
+    "new, stride 4": Variant(True, True, True, stride=4),
+}
 
 
 def set_options(device: torch.device, tf32: bool) -> None:
@@ -86,48 +108,82 @@ def set_options(device: torch.device, tf32: bool) -> None:
         torch.backends.cudnn.benchmark = True  # fixed shapes: pick the fastest kernels once
 
 
-def compiled(wm, feature, device: torch.device):
-    """The decoder, encoder and f compiled (CUDA graphs on CUDA); the same modules otherwise."""
+class Setup(NamedTuple):
+    """One variant's models, built once (as a service builds them), and its inputs."""
+
+    name: str
+    variant: Variant
+    wm: torch.nn.Module
+    feature: torch.nn.Module
+    policy: torch.nn.Module
+    engine: Engine | None
+
+
+def setup(name: str, preset: str, device: torch.device) -> Setup:
+    """A variant's models, the same random weights in every variant of that stride."""
+    v = VARIANTS[name]
+    torch.manual_seed(0)
+    wm, feature, policy = build(preset, device, v.stride)
+    engine = None
+    if v.engine:
+        outcome = (OutcomeModel(OutcomeConfig(feature_dim=feature.cfg.out_dim)).to(device)
+                   if v.outcome else None)
+        engine = Engine(wm, feature, device, outcome=outcome, chain=v.chain)
+    return Setup(name, v, wm, feature, policy, engine)
+
+
+def compiled(s: Setup, device: torch.device) -> Setup:
+    """The EFE chain compiled (CUDA graphs on CUDA): the engine's Chain, or the decoder,
+    encoder and f the modules-one-by-one path calls."""
     mode = "reduce-overhead" if device.type == "cuda" else "default"
-    wm.decode = torch.compile(wm.decode, mode=mode, dynamic=False)
-    wm.encode = torch.compile(wm.encode, mode=mode, dynamic=False)
-    feature.forward = torch.compile(feature.forward, mode=mode, dynamic=False)
-    return wm, feature
+    if s.engine is not None and s.engine.chain is not None:
+        s.engine.chain = torch.compile(s.engine.chain, mode=mode, dynamic=False)
+    else:
+        s.wm.decode = torch.compile(s.wm.decode, mode=mode, dynamic=False)
+        s.wm.encode = torch.compile(s.wm.encode, mode=mode, dynamic=False)
+        s.feature.forward = torch.compile(s.feature.forward, mode=mode, dynamic=False)
+    return s
 
 
-def decision(wm, feature, policy, M: int, N: int, device: torch.device, seed: int = 0,
-             variant: str = "new", bf16: bool = False):
-    """One decision's three stages; returns their times in ms."""
+def decision(s: Setup, M: int, N: int, device: torch.device, seed: int = 0, bf16: bool = False):
+    """One decision's three stages; returns their times in ms, the process's CPU ms and the
+    minor page faults it took."""
     autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if bf16
                 else contextlib.nullcontext())
-    return _decision(wm, feature, policy, M, N, device, seed, variant, autocast)
+    r0, c0 = resource.getrusage(resource.RUSAGE_SELF), time.process_time()
+    times = _decision(s, M, N, device, seed, autocast)
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    times["cpu"] = (time.process_time() - c0) * 1e3
+    times["faults"] = r1.ru_minflt - r0.ru_minflt
+    return times
 
 
-def _decision(wm, feature, policy, M: int, N: int, device: torch.device, seed: int,
-              variant: str, autocast):
+def _decision(s: Setup, M: int, N: int, device: torch.device, seed: int, autocast):
     rng = np.random.default_rng(seed)
     images = rng.integers(0, 255, (2, *presets.POLICY_HW, 3), dtype=np.uint8)
     past = np.zeros((2, 2), np.float32)
+    frames = list(rng.integers(0, 255, (2, *presets.CAMERA_HW, 3), dtype=np.uint8))
     times = {}
     t0 = time.perf_counter()
-    cands = policy.propose(images, past, presets.NUM_CANDIDATES, seed=seed)  # (8, 66, 2)
+    cands = s.policy.propose(images, past, presets.NUM_CANDIDATES, seed=seed)  # (8, 66, 2)
     sync(device)
     t1 = time.perf_counter()
     with autocast:
-        if variant == "old":
+        if s.engine is None:
             with torch.no_grad():
                 gen = torch.Generator(device=device)
                 gen.manual_seed(seed)
-                belief = wm.initial(1)
-                goal = feature(torch.rand(1, 3, *presets.WORLD_MODEL_HW, device=device))[0]
+                belief = s.wm.initial(1)
+                goal = s.feature(torch.rand(1, 3, *presets.WORLD_MODEL_HW, device=device))[0]
                 futures = torch.as_tensor(cands[:, 2:], device=device)
-                epi, ext = efe_terms(wm, feature, belief, futures, goal, M, N, generator=gen)
+                epi, ext = efe_terms(s.wm, s.feature, belief, futures, goal, M, N,
+                                     generator=gen)
                 epi, ext = epi.cpu().numpy(), ext.cpu().numpy()
         else:
-            engine = Engine(wm, feature, device, channels_last=VARIANTS[variant][0])
-            goal = engine.feature(rng.integers(0, 255, (*presets.WORLD_MODEL_HW, 3),
-                                               dtype=np.uint8))
-            epi, ext = engine.efe(engine.initial(), cands[:, 2:], goal, M, N, seed)
+            goal = s.engine.feature(rng.integers(0, 255, (*presets.WORLD_MODEL_HW, 3),
+                                                 dtype=np.uint8))
+            epi, ext = s.engine.efe(s.engine.initial(), cands[:, 2:], goal, M, N, seed,
+                                    frames=frames if s.variant.outcome else None)
     sync(device)
     t2 = time.perf_counter()
     G = efe.combine(epi, ext, 0, "full")
@@ -137,6 +193,38 @@ def _decision(wm, feature, policy, M: int, N: int, device: torch.device, seed: i
         (t3 - t2) * 1e3
     times["total"] = (t3 - t0) * 1e3
     return times
+
+
+def worker(conn, name: str, preset: str, args: argparse.Namespace) -> None:
+    """One variant in a process of its own (the allocator setting is per process, and glibc's
+    own behaviour cannot be set back once changed): set up, count the FLOPs, warm up, then one
+    decision per seed received, until None."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    set_options(device, args.tf32)
+    if VARIANTS[name].retain:
+        retain_freed_memory()
+    M, N = presets.EFE_SAMPLING[preset]
+    s = setup(name, preset, device)
+    with torch.inference_mode():
+        decision(s, M, N, device)  # warm-up
+        with FlopCounterMode(display=False) as counter:  # counted before compiling
+            decision(s, M, N, device)
+    if args.compile:
+        s = compiled(s, device)
+        for _ in range(3):  # compile, then record the graphs
+            decision(s, M, N, device, bf16=args.bf16)
+    elif args.bf16:
+        decision(s, M, N, device, bf16=True)
+    conn.send(counter.get_total_flops() / 1e9)
+    while (seed := conn.recv()) is not None:
+        conn.send(decision(s, M, N, device, seed=seed, bf16=args.bf16))
+
+
+def load() -> str:
+    one, five, _ = os.getloadavg()
+    return f"{one:.2f}/{five:.2f}"
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -161,44 +249,49 @@ def main(argv: list[str] | None = None) -> None:
     rate = matmul_rate(device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     options = ", ".join(o for o in ("tf32", "bf16", "compile") if getattr(args, o)) or "fp32"
+    start_load = load()
     print(f"device {device} ({name}, {torch.get_num_threads()} threads), options {options}, "
-          f"measured fp32 matmul {rate:.1f} GFLOP/s")
+          f"measured fp32 matmul {rate:.1f} GFLOP/s, load {start_load}")
     cols = ["preset", "variant", "M×N", "steps", "propose ms", "EFE ms", "select ms", "total ms",
-            "GFLOP", "of peak", "vs first"]
+            "CPU ms", "page faults", "GFLOP", "of peak", "vs first"]
     rows = []
     for preset in args.presets:
         M, N = presets.EFE_SAMPLING[preset]
-        built = {}
+        ctx = mp.get_context("spawn")
+        pipes, procs = {}, []
+        for vname in args.variants:
+            here, there = ctx.Pipe()
+            proc = ctx.Process(target=worker, args=(there, vname, preset, args), daemon=True)
+            proc.start()
+            pipes[vname] = here
+            procs.append(proc)
+        flops = {vname: pipe.recv() for vname, pipe in pipes.items()}
+        # round robin: each repeat runs every variant once (one process at a time), so a change
+        # of load meets them all
+        runs: dict[str, list[dict]] = {vname: [] for vname in pipes}
+        for i in range(args.repeats):
+            for vname, pipe in pipes.items():
+                pipe.send(i)
+                runs[vname].append(pipe.recv())
+        for pipe in pipes.values():
+            pipe.send(None)
+        for proc in procs:
+            proc.join()
         first_total = None
-        for variant in args.variants:
-            stride = VARIANTS[variant][1]
-            if stride not in built or args.compile:  # FLOPs are counted before compiling
-                built[stride] = build(preset, device, stride)
-            wm, feature, policy = built[stride]
-            with torch.inference_mode():
-                decision(wm, feature, policy, M, N, device, variant=variant)  # warm-up
-                with FlopCounterMode(display=False) as counter:
-                    decision(wm, feature, policy, M, N, device, variant=variant)
-            gflop = counter.get_total_flops() / 1e9
-            if args.compile:
-                wm, feature = compiled(wm, feature, device)
-                for _ in range(3):  # compile, then record the graphs
-                    decision(wm, feature, policy, M, N, device, variant=variant, bf16=args.bf16)
-            elif args.bf16:
-                decision(wm, feature, policy, M, N, device, variant=variant, bf16=True)
-            runs = [decision(wm, feature, policy, M, N, device, seed=i, variant=variant,
-                             bf16=args.bf16) for i in range(args.repeats)]
-            med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+        for vname, got in runs.items():
+            med = {k: statistics.median(r[k] for r in got) for k in got[0]}
             first_total = first_total or med["total"]
-            steps = presets.T_F // stride
+            gflop = flops[vname]
             frac = gflop / (med["total"] / 1e3) / rate
-            rows.append([preset, variant, f"{M}×{N}", str(steps), f"{med['propose']:.0f}",
-                         f"{med['efe']:.0f}", f"{med['select']:.2f}", f"{med['total']:.0f}",
+            rows.append([preset, vname, f"{M}×{N}", str(presets.T_F // VARIANTS[vname].stride),
+                         f"{med['propose']:.0f}", f"{med['efe']:.0f}", f"{med['select']:.2f}",
+                         f"{med['total']:.0f}", f"{med['cpu']:.0f}", f"{med['faults']:.0f}",
                          f"{gflop:.1f}", f"{100 * frac:.1f}%",
                          f"{first_total / med['total']:.2f}×"])
             print(" | ".join(rows[-1]), flush=True)
-    md = "\n".join([f"device {name}, options {options}, fp32 matmul {rate:.1f} GFLOP/s, "
-                     f"{args.repeats} repeats (median)", "",
+    md = "\n".join([f"device {name}, {torch.get_num_threads()} threads, options {options}, fp32 "
+                     f"matmul {rate:.1f} GFLOP/s, {args.repeats} repeats (median, variants in "
+                     f"turn), load average (1/5 min) {start_load} at start, {load()} at end", "",
                      "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols),
                      *("| " + " | ".join(r) + " |" for r in rows)])
     print(md)

@@ -38,3 +38,27 @@ def test_channels_last_engine_equals_nchw(name):
         assert (a is None) == (b is None)
         if a is not None:
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["mtrssm", "mtrssm-norm-head", "mtrssm-stride-bump"])
+def test_engine_equals_the_plain_rollout(name):
+    """The engine as the service runs it (channels-last, inference mode, its Chain, freed memory
+    kept) against the rollout before any speed work: NCHW, no_grad, the modules one by one."""
+    rng = np.random.default_rng(1)
+    frame = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    cand = rng.uniform(-0.1, 0.3, (4, 16, 2)).astype(np.float32)
+    plain = Engine(load_world_model(ROOT / "models" / name),
+                   load_feature(ROOT / "models" / "feature"), torch.device("cpu"),
+                   channels_last=False, chain=False)
+    fast = Engine(load_world_model(ROOT / "models" / name),
+                  load_feature(ROOT / "models" / "feature"), torch.device("cpu"))
+    assert plain.chain is None and fast.chain is not None
+    goal = plain.feature(frame)
+    torch.manual_seed(3)
+    b = plain.observe(plain.initial(), (0.1, -0.2), frame)
+    want = plain.efe(b, cand, goal, 2, 2, seed=7, with_bump=True)
+    got = fast.efe(b, cand, goal, 2, 2, seed=7, with_bump=True)
+    for a, c in zip(want, got, strict=True):
+        assert (a is None) == (c is None)
+        if a is not None:
+            np.testing.assert_allclose(c, a, rtol=1e-4, atol=1e-5)

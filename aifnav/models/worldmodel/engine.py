@@ -16,7 +16,9 @@ import torch
 from aifnav import presets
 from aifnav.data.dataset import resize
 from aifnav.models.checkpoint import load_feature, load_outcome, load_world_model
+from aifnav.models.memory import retain_freed_memory
 from aifnav.models.worldmodel.belief import Belief
+from aifnav.models.worldmodel.chain import Chain
 from aifnav.models.worldmodel.imagine import EfeJob, draw_noise, efe_terms_batch
 from aifnav.models.worldmodel.outcome import outcome_terms
 from aifnav.models.worldmodel.stride import (
@@ -66,15 +68,20 @@ class Engine:
     ``channels_last`` (default) stores the convolution weights NHWC, so the decode → re-encode →
     f chain of every imagined step runs in the layout oneDNN is fastest in (measured on this CPU:
     decode + encode + f of 32 rollouts 34 → 20 ms; equal to NCHW within 1e-8,
-    ``benchmarks/decision.py``). Every call runs in ``torch.inference_mode``.
+    ``benchmarks/decision.py``). Every call runs in ``torch.inference_mode``. ``chain`` (default)
+    computes each imagined step's decode → re-encode (→ f) with :class:`chain.Chain` (the same
+    sums, less work around them); False: the modules one by one. :meth:`load` (a service's
+    start) also keeps freed memory in the process (``aifnav/models/memory.py``), so the
+    rollout's per-step maps are not page-faulted in anew every step.
     """
 
     def __init__(self, model: torch.nn.Module, feature: torch.nn.Module,
                  device: torch.device, channels_last: bool = True,
-                 outcome: torch.nn.Module | None = None) -> None:
+                 outcome: torch.nn.Module | None = None, chain: bool = True) -> None:
         fmt = torch.channels_last if channels_last else torch.contiguous_format
         self.model = model.to(device, memory_format=fmt).eval()
         self.feature_net = feature.to(device, memory_format=fmt).eval()
+        self.chain = Chain(self.model, self.feature_net) if chain else None
         self.device = device
         self.kind = model.cfg.kind
         self.hw = tuple(model.cfg.image_hw)
@@ -88,6 +95,7 @@ class Engine:
              threads: int = 0, outcome: str | Path | None = None) -> Engine:
         if threads > 0:
             torch.set_num_threads(threads)
+        retain_freed_memory()
         dev = pick_device(device)
         f = load_feature(feature, str(dev))
         out = None
@@ -152,7 +160,8 @@ class Engine:
         # with an outcome model the world model answers the epistemic term only: its f and bump
         # passes would be thrown away
         results = efe_terms_batch(self.model, self.feature_net, list(jobs),
-                                  with_bump=not outcome, with_extrinsic=not outcome)
+                                  with_bump=not outcome, with_extrinsic=not outcome,
+                                  chain=self.chain)
         out = []
         for call, terms, (p, steps, pending) in zip(calls, results, spans, strict=True):
             got = tuple(None if x is None else

@@ -38,6 +38,7 @@ import torch
 
 from aifnav.models.worldmodel.belief import Belief, kl_categorical, sample_st
 from aifnav.models.worldmodel.bump import bump_surprise
+from aifnav.models.worldmodel.chain import ChainFn, plain_chain
 
 
 class EFENoise(NamedTuple):
@@ -121,7 +122,8 @@ def _rows(u: torch.Tensor, n: int, m: int, k: int) -> torch.Tensor:
 
 @torch.no_grad()
 def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
-                    with_extrinsic: bool = True) -> list[tuple[torch.Tensor, ...]]:
+                    with_extrinsic: bool = True, chain: ChainFn | None = None
+                    ) -> list[tuple[torch.Tensor, ...]]:
     """The EFE terms of several requests (several robots) in one batched rollout.
 
     Every job keeps its own belief, goal, M × N and noise, so each result equals
@@ -130,7 +132,9 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
     running (a prefix of the batch) are stepped, so no padded step is computed.
     Returns, in the order given, (epistemic (n, T), extrinsic (n, T), bump (n, T) or None;
     None also when not ``with_bump``). ``with_extrinsic`` False: the extrinsic term is not
-    computed (zeros), for a caller that reads it elsewhere (the outcome model).
+    computed (zeros), for a caller that reads it elsewhere (the outcome model). ``chain``: what
+    computes steps (5)–(6), e(ô_τ) and f(ô_τ) (``chain.py``; the engine passes its ``Chain``),
+    the modules one by one when None.
     """
     if not jobs:
         return []
@@ -166,6 +170,8 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
                                                                           strict=True)])
                  for f in range(len(Belief._fields))))
     from_head = model.cfg.extrinsic_source == "head"
+    chain = chain or plain_chain(model, feature)
+    decoded_f = with_extrinsic and not from_head
     bumps = model.bump_head is not None and with_bump
     per_row = torch.zeros(3 if bumps else 2, batch, steps, dtype=dtype, device=device)
     for t in range(steps):
@@ -174,11 +180,12 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
             b = b.index(slice(0, r))
         pred, prior_l, _ = model.predict(b, acts[:r, t], noise_h=u_h[t, :r])     # (1)–(4)
         imagined = pred._replace(s_l=sample_st(prior_l, u_prior[t, :r]))
-        o_hat = model.decode(imagined).clamp(0.0, 1.0)                           # (5)
-        post_l = model.posterior(pred, model.encode(o_hat))                      # (6)
+        embed, f_hat = chain(imagined, decoded_f)                               # (5)
+        post_l = model.posterior(pred, embed)                                    # (6)
         per_row[0, :r, t] = kl_categorical(post_l, prior_l)
         if with_extrinsic:
-            f_hat = model.feature_head(imagined.features()) if from_head else feature(o_hat)
+            if from_head:
+                f_hat = model.feature_head(imagined.features())
             per_row[1, :r, t] = feature.distance(f_hat, goal[:r])
         if bumps:
             per_row[2, :r, t] = bump_surprise(model, imagined)
