@@ -10,20 +10,34 @@ the selector's combination and argmin. Weights are random: the cost does not dep
 FLOPs are counted with ``torch.utils.flop_counter`` on one decision; "of peak" is the fraction of
 this device's measured dense fp32 matmul rate (a 2048² matmul) the decision achieves.
 
-Variants, timed side by side in one run (same weights, same inputs):
-- ``old``: the EFE code path before the speed work: NCHW weights, ``torch.no_grad``;
-- ``new``: the world-model service's path (``Engine.efe``): channels-last weights,
-  ``torch.inference_mode`` — the same numbers (``tests/test_engine.py``);
+Variants, timed side by side in one run: every variant in a process of its own (the allocator
+setting of ``aifnav/models/memory.py`` is per process and glibc's own cannot be set back), the
+same seeds and random weights in each, the repeats taken in turn (variant 1, 2, …, then again),
+so a change of load meets them all. Besides wall ms per stage: the process's CPU ms and minor
+page faults per decision, and the load average at the start and end (on a loaded machine wall
+time is CPU time plus waiting; compare variants within one table only).
+- ``old``: the EFE code path before the speed work: NCHW weights, ``torch.no_grad``, the modules
+  one by one;
+- ``session 3``: channels-last weights, ``torch.inference_mode`` (``Engine(chain=False)``);
+- ``new``: the world-model service's path (``Engine.load``): also the engine's decode →
+  re-encode (→ f) chain (``chain.py``) and freed memory kept (``memory.py``) — the same numbers
+  (``tests/test_engine.py``, ``tests/test_chain.py``);
+- ``new, outcome``: the default navigation stack (``serve worldmodel --outcome``): the rollout
+  computes the epistemic term only (decode → re-encode, no f), the outcome model (random
+  weights, ``OutcomeConfig()``) the extrinsic and bump terms;
 - ``new, stride 4``: the named option ``step_stride=4`` (a world model stepping every 4 control
-  steps, ``aifnav/models/worldmodel/stride.py``): 16 imagined steps for a 64-step candidate.
+  steps, ``aifnav/models/worldmodel/stride.py``): 16 imagined steps for a 64-step candidate;
+- ``new, bf16``: the named option ``Engine(bf16=True)`` (``serve worldmodel --bf16``): the chain
+  in bfloat16, which changes the numbers (by less than another seed does, ``chain.py``).
 
 Speed options for a GPU, each a flag so they are measured against the plain run
 (``benchmarks/gpu.sh`` runs them side by side): ``--tf32`` (TF32 matmuls and convolutions),
 ``--bf16`` (the world model's rollout autocast to bfloat16: changes the numbers, a named option;
 the diffusion policy stays fp32, its DDIM arithmetic in bf16 gave NaN candidates), ``--compile``
-(``torch.compile`` of the decoder, encoder and f; on CUDA mode ``reduce-overhead``, i.e. CUDA
-graphs of each, which removes the launch overhead of the 64-step loop's small kernels). FLOPs are
-counted on the plain models.
+(``torch.compile`` of the engine's chain, or of the decoder, encoder and f where a variant calls
+them; on CUDA mode ``reduce-overhead``, i.e. CUDA graphs, which removes the launch overhead of the
+64-step loop's small kernels; on this CPU it did not pay: the compiled chain took 22–24 ms a step
+against 19–22 ms eager, after 25–30 s of compiling). FLOPs are counted on the plain models.
 """
 
 from __future__ import annotations
@@ -90,6 +104,7 @@ class Variant(NamedTuple):
     retain: bool  # freed memory kept in the process (memory.py), else glibc's thresholds
     stride: int = 1
     outcome: bool = False  # an outcome model answers the extrinsic and bump terms
+    bf16: bool = False  # the engine's chain in bfloat16 (Engine(bf16=True), an option)
 
 
 VARIANTS = {
@@ -98,6 +113,7 @@ VARIANTS = {
     "new": Variant(True, True, True),
     "new, outcome": Variant(True, True, True, outcome=True),
     "new, stride 4": Variant(True, True, True, stride=4),
+    "new, bf16": Variant(True, True, True, bf16=True),
 }
 
 
@@ -128,7 +144,7 @@ def setup(name: str, preset: str, device: torch.device) -> Setup:
     if v.engine:
         outcome = (OutcomeModel(OutcomeConfig(feature_dim=feature.cfg.out_dim)).to(device)
                    if v.outcome else None)
-        engine = Engine(wm, feature, device, outcome=outcome, chain=v.chain)
+        engine = Engine(wm, feature, device, outcome=outcome, chain=v.chain, bf16=v.bf16)
     return Setup(name, v, wm, feature, policy, engine)
 
 

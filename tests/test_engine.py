@@ -62,3 +62,27 @@ def test_engine_equals_the_plain_rollout(name):
         assert (a is None) == (c is None)
         if a is not None:
             np.testing.assert_allclose(c, a, rtol=1e-4, atol=1e-5)
+
+
+def test_bf16_chain_is_an_option_within_the_sampling_noise():
+    """Engine(bf16=True) changes the numbers (a named option), by less than another seed does."""
+    rng = np.random.default_rng(1)
+    frame = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    cand = rng.uniform(-0.1, 0.3, (8, 16, 2)).astype(np.float32)
+
+    def engine(**kw):
+        return Engine(load_world_model(ROOT / "models" / "mtrssm"),
+                      load_feature(ROOT / "models" / "feature"), torch.device("cpu"), **kw)
+
+    with pytest.raises(ValueError, match="chain=True"):
+        engine(chain=False, bf16=True)
+    fp32, bf16 = engine(), engine(bf16=True)
+    goal = fp32.feature(frame)
+    torch.manual_seed(3)
+    b = fp32.observe(fp32.initial(), (0.1, -0.2), frame)
+    want = fp32.efe(b, cand, goal, 2, 2, seed=7)
+    got = bf16.efe(b, cand, goal, 2, 2, seed=7)
+    other_seed = fp32.efe(b, cand, goal, 2, 2, seed=8)
+    for w, g, o in zip(want, got, other_seed, strict=True):
+        assert g.shape == w.shape and np.isfinite(g).all()
+        assert np.abs(g - w).mean() < np.abs(o - w).mean()

@@ -217,6 +217,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="outcome model checkpoint: the extrinsic and bump terms are read "
                              "from it (models/worldmodel/outcome.py); the epistemic stays the "
                              "world model's")
+    parser.add_argument("--bf16", action="store_true",
+                        help="an option: each imagined step's decode -> re-encode (-> f) in "
+                             "bfloat16 (1.5x faster on a CPU with AMX; changes the numbers, by "
+                             "less than another seed does: models/worldmodel/chain.py)")
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     parser.add_argument("--robot", action="append", default=None,
                         help="robot id to serve (repeatable; default tb4)")
@@ -231,7 +235,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     engine = Engine.load(args.checkpoint, args.feature, args.device, args.threads,
-                         outcome=getattr(args, "outcome", None))
+                         outcome=getattr(args, "outcome", None),
+                         bf16=getattr(args, "bf16", False))
     if engine.kind != args.model:
         raise SystemExit(f"--model {args.model} but {args.checkpoint} holds a {engine.kind}")
     stop = transport.StopFlag().install()

@@ -150,3 +150,23 @@ class Chain:
             return embed, None
         f = self.feature
         return embed, f.mlp(f.pool(_conv_silu(self.f_convs, x)).flatten(1))
+
+
+def bf16_chain(chain: ChainFn, device_type: str) -> ChainFn:
+    """``chain`` autocast to bfloat16, its outputs back in float32 (an option:
+    ``Engine(bf16=True)``, ``serve worldmodel --bf16``); the transition, posteriors and KL stay
+    float32.
+
+    It changes the numbers: a sample of the categorical latents that lands near a class boundary
+    flips, and the rollout goes on from there. Measured on the committed ``mtrssm`` and
+    ``mtrssm-norm-head`` (8 candidates × 64 steps, 2 × 2): the per-step terms move by 7–13 % on
+    average (rank correlation of the 8 candidates' sums with float32's 0.33–0.76), less than
+    another seed moves them in float32 (13–22 %, −0.19–0.60): within the sampling noise of M × N
+    = 2 × 2, not float rounding. On this CPU (AMX) the chain took 11.5–11.9 ms a step against
+    16.8–18.6 ms in float32 (32 rollouts, one thread).
+    """
+    def run(imagined: Belief, with_feature: bool):
+        with torch.autocast(device_type, dtype=torch.bfloat16):
+            embed, f = chain(imagined, with_feature)
+        return embed.float(), (None if f is None else f.float())
+    return run

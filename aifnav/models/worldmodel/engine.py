@@ -18,7 +18,7 @@ from aifnav.data.dataset import resize
 from aifnav.models.checkpoint import load_feature, load_outcome, load_world_model
 from aifnav.models.memory import retain_freed_memory
 from aifnav.models.worldmodel.belief import Belief
-from aifnav.models.worldmodel.chain import Chain
+from aifnav.models.worldmodel.chain import Chain, bf16_chain
 from aifnav.models.worldmodel.imagine import EfeJob, draw_noise, efe_terms_batch
 from aifnav.models.worldmodel.outcome import outcome_terms
 from aifnav.models.worldmodel.stride import (
@@ -72,16 +72,22 @@ class Engine:
     computes each imagined step's decode → re-encode (→ f) with :class:`chain.Chain` (the same
     sums, less work around them); False: the modules one by one. :meth:`load` (a service's
     start) also keeps freed memory in the process (``aifnav/models/memory.py``), so the
-    rollout's per-step maps are not page-faulted in anew every step.
+    rollout's per-step maps are not page-faulted in anew every step. ``bf16`` (an option, off):
+    that chain autocast to bfloat16 (``chain.bf16_chain``), which changes the numbers.
     """
 
     def __init__(self, model: torch.nn.Module, feature: torch.nn.Module,
                  device: torch.device, channels_last: bool = True,
-                 outcome: torch.nn.Module | None = None, chain: bool = True) -> None:
+                 outcome: torch.nn.Module | None = None, chain: bool = True,
+                 bf16: bool = False) -> None:
         fmt = torch.channels_last if channels_last else torch.contiguous_format
         self.model = model.to(device, memory_format=fmt).eval()
         self.feature_net = feature.to(device, memory_format=fmt).eval()
         self.chain = Chain(self.model, self.feature_net) if chain else None
+        if bf16:
+            if self.chain is None:
+                raise ValueError("bf16 autocasts the engine's chain: it needs chain=True")
+            self.chain = bf16_chain(self.chain, device.type)
         self.device = device
         self.kind = model.cfg.kind
         self.hw = tuple(model.cfg.image_hw)
@@ -92,7 +98,7 @@ class Engine:
 
     @classmethod
     def load(cls, checkpoint: str | Path, feature: str | Path, device: str = "auto",
-             threads: int = 0, outcome: str | Path | None = None) -> Engine:
+             threads: int = 0, outcome: str | Path | None = None, bf16: bool = False) -> Engine:
         if threads > 0:
             torch.set_num_threads(threads)
         retain_freed_memory()
@@ -104,7 +110,7 @@ class Engine:
             if out.cfg.feature_dim != f.cfg.out_dim:
                 raise ValueError(f"outcome {outcome}: feature_dim {out.cfg.feature_dim} must be "
                                  f"f's out_dim {f.cfg.out_dim} ({feature})")
-        return cls(load_world_model(checkpoint, str(dev)), f, dev, outcome=out)
+        return cls(load_world_model(checkpoint, str(dev)), f, dev, outcome=out, bf16=bf16)
 
     def _image(self, rgb: np.ndarray) -> torch.Tensor:
         return image_tensor(rgb, self.hw, self.device)
