@@ -180,7 +180,7 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
             b = b.index(slice(0, r))
         pred, prior_l, _ = model.predict(b, acts[:r, t], noise_h=u_h[t, :r])     # (1)–(4)
         imagined = pred._replace(s_l=sample_st(prior_l, u_prior[t, :r]))
-        embed, f_hat = chain(imagined, decoded_f)                               # (5)
+        embed, f_hat = chain(imagined, decoded_f)                                # (5)
         post_l = model.posterior(pred, embed)                                    # (6)
         per_row[0, :r, t] = kl_categorical(post_l, prior_l)
         if with_extrinsic:
