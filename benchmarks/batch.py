@@ -20,6 +20,7 @@ import torch
 from aifnav import presets
 from aifnav.atomic import write_text
 from aifnav.models.checkpoint import load_feature, load_policy, load_world_model
+from aifnav.models.memory import retain_freed_memory
 from aifnav.models.policy.actions import ProposeCall
 from aifnav.models.policy.config import model_config
 from aifnav.models.policy.registry import POLICIES, propose_batch
@@ -60,6 +61,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    retain_freed_memory()  # as Engine.load does for the service
     device = torch.device(args.device)
     wm, feature, policy = models(args.preset, device)
     engine = Engine(wm, feature, device)
