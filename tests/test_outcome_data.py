@@ -106,3 +106,16 @@ def test_a_batch_takes_the_configured_share_of_counterfactual_windows(shard, tmp
     assert not any(np.array_equal(a[0].numpy(), c) for c in cand)
     x, *_ = train_outcome.mixed_batch(roam, [], 8, 8, 0.25, np.random.default_rng(0))
     assert x.shape[0] == 8
+
+
+def test_shards_of_one_seed_hold_different_walks(tmp_path):
+    torch.manual_seed(0)
+    policy = POLICIES["diffusion"](model_config("diffusion", "tiny")).eval()
+    kw = dict(walks=1, decisions=1, candidates=1, horizon=4, execute=2, clearance=(0.05, 0.2),
+              seed=3, progress=False)
+    poses = []
+    for i, k in enumerate((0, 1, 0)):
+        collect_shard(tmp_path / f"s{i}", policy, shard=k, **kw)
+        poses.append(Dataset.open(tmp_path / f"s{i}").pose_gt[1])
+    assert not np.allclose(poses[0], poses[1])
+    np.testing.assert_array_equal(poses[0], poses[2])

@@ -57,8 +57,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 def collect_shard(out: str | Path, policy, walks: int, decisions: int, candidates: int,
                   horizon: int, execute: int, clearance: tuple[float, float], seed: int,
-                  variant: str = "main", progress: bool = True) -> dict:
-    """One dataset of ``walks`` × ``decisions`` × ``candidates`` candidate episodes."""
+                  variant: str = "main", progress: bool = True, shard: int = 0) -> dict:
+    """One dataset of ``walks`` × ``decisions`` × ``candidates`` candidate episodes; walk w of
+    shard s draws from the generator seeded by (seed, s, w), so no two (seed, shard) pairs
+    share a walk."""
     from tqdm import tqdm
 
     from aifnav.data.dataset import DatasetWriter
@@ -74,7 +76,7 @@ def collect_shard(out: str | Path, policy, walks: int, decisions: int, candidate
                          f"{decisions}, {candidates}")
     hw = WORLD_MODEL_HW
     room = Room(variant, seed=seed)
-    meta = {"backend": "sim", "variant": variant, "seed": seed, "kind": "outcomes",
+    meta = {"backend": "sim", "variant": variant, "seed": seed, "shard": shard, "kind": "outcomes",
             "policy": str(getattr(policy, "source", "")), "candidates": candidates,
             "horizon": horizon, "execute": execute, "clearance": list(clearance)}
     t0, blocked_steps, steps = time.perf_counter(), 0, 0
@@ -83,7 +85,7 @@ def collect_shard(out: str | Path, policy, walks: int, decisions: int, candidate
         with DatasetWriter(out, [hw], meta=meta, has_pose_gt=True) as writer:
             bar = tqdm(total=walks * decisions, unit="decision", disable=not progress)
             for walk in range(walks):
-                rng = np.random.default_rng([seed, walk])
+                rng = np.random.default_rng([seed, shard, walk])
                 room.reset(patterns.random_free_pose(rng, room, float(rng.uniform(*clearance))))
                 teleop = RoamingTeleop(room, rng)
                 cams, past, pressed = [room.render()], [], [False]
@@ -153,6 +155,6 @@ def run(args: argparse.Namespace) -> int:
             continue
         summary = collect_shard(out, policy, args.walks, args.decisions, args.candidates,
                                 args.horizon, args.execute, tuple(args.clearance),
-                                args.seed + 1000 * s, args.variant, not args.no_progress)
+                                args.seed, args.variant, not args.no_progress, shard=s)
         print(f"wrote {out}: {summary}")
     return 0

@@ -180,6 +180,8 @@ def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, reco
                                   "precision": rep.precision,
                                   "epistemic": rep.epistemic.mean(1).tolist(),
                                   "extrinsic": rep.extrinsic.mean(1).tolist(),
+                                  "bump": (None if rep.bump is None
+                                           else rep.bump.mean(1).tolist()),
                                   "G": rep.G.tolist(), "world_model": rep.world_model,
                                   "plan_id": rep.plan.plan_id if rep.plan else "",
                                   "timings_ms": rep.timings_ms}

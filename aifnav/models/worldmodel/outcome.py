@@ -17,6 +17,12 @@ The extrinsic value is then f's distance between f̂_k and f(o_g) (the paper's t
 predicted outcome) and the bump's expected surprise under its preference (``bump.py``). The
 epistemic value stays the MTRSSM's (it is about the latent state, which this model has none of).
 Commands enter normalised to [−1, 1] (``action_input``).
+
+Its data: the roaming recordings, and the policy's own candidates driven from sampled poses
+(``aifnav collect outcomes``, ``train outcome --counterfactual``). Trained on roaming alone its
+bump is underconfident where the robot navigates: on held-out candidates (``data/cf-7000-2``) the
+mean p was 0.04–0.07 against true rates of 0.14–0.32 (steps 1–8 … 33–64), so its term was small
+beside the extrinsic one.
 """
 
 from __future__ import annotations
