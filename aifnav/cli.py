@@ -39,6 +39,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("train", "policy"): ("aifnav.train.policy", "train the diffusion policy or GSP"),
     ("eval", "imagine"): ("aifnav.eval.imagine", "Table I: imagination SSIM/PSNR per model"),
     ("eval", "rank"): ("aifnav.eval.rank", "does imagination tell where candidates lead (sim)"),
+    ("eval", "outcome"): ("aifnav.eval.outcome",
+                          "outcome models on held-out candidates (collect outcomes data)"),
     ("eval", "preference"): ("aifnav.eval.preference",
                              "does a goal preference measure progress (sim data)"),
     ("eval", "policy"): ("aifnav.eval.policy", "Fig. 6: candidate trajectories and diversity"),

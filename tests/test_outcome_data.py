@@ -5,6 +5,7 @@ episode whose first window is the decision's question (o_{t−1}, o_t, the candi
 from __future__ import annotations
 
 import argparse
+import json
 
 import numpy as np
 import pytest
@@ -17,8 +18,9 @@ from aifnav.eval.truth import rollout
 from aifnav.models import checkpoint
 from aifnav.models.policy.config import model_config
 from aifnav.models.policy.registry import POLICIES
-from aifnav.models.worldmodel.config import FeatureConfig
+from aifnav.models.worldmodel.config import FeatureConfig, OutcomeConfig
 from aifnav.models.worldmodel.feature import FeatureEncoder
+from aifnav.models.worldmodel.outcome import OutcomeModel
 from aifnav.presets import FEATURE_PRESETS, apply_preset
 from aifnav.sim.room import Room
 from aifnav.train import outcome as train_outcome
@@ -119,3 +121,30 @@ def test_shards_of_one_seed_hold_different_walks(tmp_path):
         poses.append(Dataset.open(tmp_path / f"s{i}").pose_gt[1])
     assert not np.allclose(poses[0], poses[1])
     np.testing.assert_array_equal(poses[0], poses[2])
+
+
+def test_eval_outcome_tables_a_model_on_held_out_candidates(shard, tmp_path):
+    from aifnav.eval import outcome as eval_outcome
+
+    cf, _ = shard
+    torch.manual_seed(0)
+    feature = FeatureEncoder(apply_preset(FeatureConfig(), FEATURE_PRESETS, "tiny")).eval()
+    fdir, odir = tmp_path / "f", tmp_path / "o"
+    checkpoint.save(fdir, feature, {"kind": "feature",
+                                    "model": feature.cfg.model_dump(mode="json")}, 0)
+    model = OutcomeModel(OutcomeConfig(channels=(4, 4), hidden=16, action_embed=4,
+                                       pool_hw=(2, 2), feature_dim=feature.cfg.out_dim))
+    checkpoint.save(odir, model, {"kind": "outcome", "model": model.cfg.model_dump(mode="json")}, 0)
+    args = argparse.Namespace(checkpoints=[str(odir)], data=[str(cf)], feature=str(fdir),
+                              out=str(tmp_path / "r"), threads=1)
+    assert eval_outcome.run(args) == 0
+    res = json.loads((tmp_path / "r" / "outcome.json").read_text())
+    assert res["decisions"] == 4
+    r = res["models"][str(odir)]
+    # horizon 8 → the first band only; its true rate is the shard's bumped fraction
+    ds = Dataset.open(cf)
+    rate = np.mean([ds.blocked[s + 1:s + 9].mean() for s in ds.episodes[:, 0]])
+    assert [c["steps"] for c in r["calibration"]] == ["1–8"]
+    assert abs(r["calibration"][0]["rate"] - rate) < 1e-6
+    assert r["cf_least_blocked"] <= r["cf_pick_blocked"] + 1e-9
+    assert "ρ bump" in (tmp_path / "r" / "outcome.md").read_text()

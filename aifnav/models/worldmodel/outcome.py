@@ -20,9 +20,9 @@ Commands enter normalised to [−1, 1] (``action_input``).
 
 Its data: the roaming recordings, and the policy's own candidates driven from sampled poses
 (``aifnav collect outcomes``, ``train outcome --counterfactual``). Trained on roaming alone its
-bump is underconfident where the robot navigates: on held-out candidates (``data/cf-7000-2``) the
-mean p was 0.04–0.07 against true rates of 0.14–0.32 (steps 1–8 … 33–64), so its term was small
-beside the extrinsic one.
+bump is underconfident where the robot navigates: on held-out candidates the mean p fell from
+0.19 to 0.07 over steps 1–8 … 33–64 while the true rate rose from 0.20 to 0.36, so its term was
+small beside the extrinsic one (``aifnav eval outcome``, ``results/outcome/``).
 """
 
 from __future__ import annotations
