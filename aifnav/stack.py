@@ -51,6 +51,8 @@ class StackSpec:
         return replace(self, **changes)
 
 
+STRICT = ["--bump-preference", "1e-4"]
+
 # the methods of the paper's tables; read-only: take a changed copy with ``StackSpec.with_``
 METHODS: dict[str, StackSpec] = {
     "ours": StackSpec(),
@@ -59,6 +61,10 @@ METHODS: dict[str, StackSpec] = {
     "rssm": StackSpec(world_model="rssm"),
     "outcome": StackSpec(outcome=True),
     "outcome-extrinsic": StackSpec(outcome=True, mode="only-extrinsic"),
+    # a stricter preference for not bumping, p(bump | C) = 1e-4 in place of 1e-2 (bump.py)
+    "outcome-strict": StackSpec(outcome=True, extra={"worldmodel": STRICT}),
+    "outcome-extrinsic-strict": StackSpec(outcome=True, mode="only-extrinsic",
+                                          extra={"worldmodel": STRICT}),
     # the paper's ablations (Table III) of the stack with the outcome model
     "outcome-rssm": StackSpec(world_model="rssm", outcome=True),
     "outcome-gsp": StackSpec(policy="gsp", outcome=True),

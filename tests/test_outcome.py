@@ -129,3 +129,29 @@ def test_train_outcome_cli_round_trip_and_the_engine_reads_it(tmp_path):
         engine.outcome_terms(rgb[:1], np.zeros((2, 5, 2), np.float32), goal)
     with pytest.raises(RuntimeError, match="no outcome model"):
         base.outcome_terms(rgb, np.zeros((2, 5, 2), np.float32), goal)
+
+
+def test_a_stricter_bump_preference_rescores_the_same_predicted_bump():
+    """``Engine.load(bump_preference=)`` changes C, not the model: the same p(bump) is read
+    through the other ε, and an ε outside (0, 1) is refused by name."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent / "models"
+    args = (root / "mtrssm", root / "feature")
+    base = Engine.load(*args, device="cpu", outcome=root / "outcome")
+    strict = Engine.load(*args, device="cpu", outcome=root / "outcome", bump_preference=1e-4)
+    assert strict.outcome.cfg.bump_preference == 1e-4 and base.outcome.cfg.bump_preference == 0.01
+    rng = np.random.default_rng(0)
+    rgb = [rng.integers(0, 255, (240, 320, 3), dtype=np.uint8) for _ in range(2)]
+    cand = rng.uniform(-0.2, 0.3, (4, 16, 2)).astype(np.float32)
+    goal = base.feature(rgb[0])
+    (ext_a, b_a), (ext_b, b_b) = (e.outcome_terms(rgb, cand, goal) for e in (base, strict))
+    np.testing.assert_allclose(ext_a, ext_b, rtol=1e-6)
+
+    def p_of(b, eps):
+        return (b + math.log1p(-eps)) / (math.log1p(-eps) - math.log(eps))
+
+    np.testing.assert_allclose(p_of(b_a, 0.01), p_of(b_b, 1e-4), atol=1e-5)
+    assert not np.allclose(b_a, b_b)
+    with pytest.raises(ValueError, match="bump_preference"):
+        Engine.load(*args, device="cpu", outcome=root / "outcome", bump_preference=1.5)

@@ -221,6 +221,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="an option: each imagined step's decode -> re-encode (-> f) in "
                              "bfloat16 (1.5x faster on a CPU with AMX; changes the numbers, by "
                              "less than another seed does: models/worldmodel/chain.py)")
+    parser.add_argument("--bump-preference", type=float, default=None, metavar="EPS",
+                        help="p(bump | C) of the preference for not bumping, in place of the "
+                             "checkpoints' (bump.py; the expected surprise is computed from it)")
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     parser.add_argument("--robot", action="append", default=None,
                         help="robot id to serve (repeatable; default tb4)")
@@ -236,7 +239,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     engine = Engine.load(args.checkpoint, args.feature, args.device, args.threads,
                          outcome=getattr(args, "outcome", None),
-                         bf16=getattr(args, "bf16", False))
+                         bf16=getattr(args, "bf16", False),
+                         bump_preference=getattr(args, "bump_preference", None))
     if engine.kind != args.model:
         raise SystemExit(f"--model {args.model} but {args.checkpoint} holds a {engine.kind}")
     stop = transport.StopFlag().install()

@@ -98,7 +98,10 @@ class Engine:
 
     @classmethod
     def load(cls, checkpoint: str | Path, feature: str | Path, device: str = "auto",
-             threads: int = 0, outcome: str | Path | None = None, bf16: bool = False) -> Engine:
+             threads: int = 0, outcome: str | Path | None = None, bf16: bool = False,
+             bump_preference: float | None = None) -> Engine:
+        """``bump_preference``: p(bump | C) in place of the checkpoints' (the world model's bump
+        head and the outcome model's): a preference of the agent, not a learned weight."""
         if threads > 0:
             torch.set_num_threads(threads)
         retain_freed_memory()
@@ -110,7 +113,14 @@ class Engine:
             if out.cfg.feature_dim != f.cfg.out_dim:
                 raise ValueError(f"outcome {outcome}: feature_dim {out.cfg.feature_dim} must be "
                                  f"f's out_dim {f.cfg.out_dim} ({feature})")
-        return cls(load_world_model(checkpoint, str(dev)), f, dev, outcome=out, bf16=bf16)
+        model = load_world_model(checkpoint, str(dev))
+        if bump_preference is not None:
+            if not 0.0 < bump_preference < 1.0:
+                raise ValueError(f"bump_preference must be in (0, 1), got {bump_preference}")
+            for m in (model, out):
+                if m is not None and hasattr(m.cfg, "bump_preference"):
+                    m.cfg = m.cfg.model_copy(update={"bump_preference": bump_preference})
+        return cls(model, f, dev, outcome=out, bf16=bf16)
 
     def _image(self, rgb: np.ndarray) -> torch.Tensor:
         return image_tensor(rgb, self.hw, self.device)
