@@ -22,7 +22,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("sim", "snapshot"): ("aifnav.sim.commands", "render the camera view at a pattern or pose"),
     ("sim", "map"): ("aifnav.sim.commands", "draw the top-down map with the nine patterns"),
     ("collect",): ("aifnav.data.collect", "record roaming tele-operation in the simulated room"),
-    ("collect", "outcomes"): ("aifnav.data.outcomes",
+    ("collect", "outcomes"): ("aifnav.eval.collect",
                               "drive the policy's candidates from sampled poses (outcome data)"),
     ("data", "import-bag"): ("aifnav.data.bag", "import a TurtleBot 4 rosbag2 (sqlite3/MCAP)"),
     ("data", "stride"): ("aifnav.data.stride", "a dataset at every k-th step (step_stride)"),

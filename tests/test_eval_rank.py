@@ -59,7 +59,8 @@ def tiny_models(zero_actions: bool):
 def test_a_model_blind_to_actions_has_zero_sensitivity(states):
     model, feature = tiny_models(zero_actions=True)
     entry, strips = rank.evaluate_model(model, feature, states, args())
-    assert entry["action_sensitivity"] == {"8": 0.0}
+    # zero up to float round-off: the candidates' batches are summed in different orders
+    assert entry["action_sensitivity"] == {"8": pytest.approx(0.0, abs=1e-9)}
     assert len(strips) == 2
 
 

@@ -49,7 +49,8 @@ from services.client.service import open_client
 log = logging.getLogger("aifnav.eval.nav")
 
 METHODS = ("ours", "only-extrinsic", "only-epistemic", "rssm", "gsp", "cem", "outcome",
-           "outcome-extrinsic", "outcome-strict", "outcome-extrinsic-strict", "outcome-rssm",
+           "outcome-extrinsic", "outcome-strict", "outcome-extrinsic-strict", "outcome-nobump",
+           "outcome-extrinsic-nobump", "outcome-rssm",
            "outcome-gsp", "outcome-cem",
            "random", "oracle", "render", "render-extrinsic", "render-bump",
            "render-extrinsic-bump")
