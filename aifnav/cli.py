@@ -41,6 +41,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("eval", "rank"): ("aifnav.eval.rank", "does imagination tell where candidates lead (sim)"),
     ("eval", "outcome"): ("aifnav.eval.outcome",
                           "outcome models on held-out candidates (collect outcomes data)"),
+    ("eval", "collisions"): ("aifnav.eval.collisions",
+                             "where a navigation run's collisions come from (sim)"),
     ("eval", "preference"): ("aifnav.eval.preference",
                              "does a goal preference measure progress (sim data)"),
     ("eval", "policy"): ("aifnav.eval.policy", "Fig. 6: candidate trajectories and diversity"),

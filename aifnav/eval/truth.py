@@ -26,10 +26,12 @@ class Rollout:
     frames: np.ndarray | None  # (T, h, w, 3) uint8 rendered after each step; None: not asked
 
 
-def rollout(room, pose: Pose, actions: np.ndarray, hw: tuple[int, int] | None = None) -> Rollout:
-    """Reset ``room`` to ``pose`` and drive ``actions`` (T, 2); with ``hw``, render after every
-    step and shrink as the dataset was (``dataset.resize``)."""
-    room.reset(pose)
+def rollout(room, pose: Pose, actions: np.ndarray, hw: tuple[int, int] | None = None,
+            in_contact: bool = False) -> Rollout:
+    """Reset ``room`` to ``pose`` (``in_contact``: as ``Room.reset``) and drive ``actions``
+    (T, 2); with ``hw``, render after every step and shrink as the dataset was
+    (``dataset.resize``)."""
+    room.reset(pose, in_contact=in_contact)
     poses, onsets, blocked, frames = [], [], [], []
     for v, w in np.asarray(actions, np.float64).reshape(-1, 2):
         onsets.append(room.step(float(v), float(w)))

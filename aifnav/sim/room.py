@@ -75,8 +75,10 @@ class Room:
     def odom(self) -> Pose:
         return self.odometry.pose
 
-    def reset(self, pose: Pose) -> None:
-        """Place the robot at ``pose`` (room frame); odometry restarts at (0, 0, 0)."""
+    def reset(self, pose: Pose, in_contact: bool = False) -> None:
+        """Place the robot at ``pose`` (room frame); odometry restarts at (0, 0, 0).
+        ``in_contact``: the robot is still in a contact it made before (pushing on counts no new
+        collision until it has left the touching band), as when a logged pose is re-driven."""
         x, y, yaw = _pose3(pose, "pose")
         r = ROBOT_RADIUS
         if not (r <= x <= ROOM_W - r and r <= y <= ROOM_L - r):
@@ -88,7 +90,7 @@ class Room:
                              f"{sorted(set(h.split('/')[0] for h in hits))}")
         self.pose = (x, y, wrap(yaw))
         self.odometry.reset()
-        self._in_contact = False
+        self._in_contact = bool(in_contact)
         self.collisions = 0
         self.steps = 0
         self.last_command = (0.0, 0.0)
