@@ -83,7 +83,8 @@ def test_a_run_folder_is_split_by_cause(wall, tmp_path):
         collisions.GoalDistance(wall[0].free_grid(0.1, 0.04), 0.1, tuple(spec["goal"])))[1]
     assert entry["progress_m"]["chosen"] == pytest.approx((2 * forward + turn) / 3)
     assert entry["rescored"][1]["progress_m"] == pytest.approx((forward + 2 * turn) / 3)
-    assert "| outcome-main | 3 | 66.7 % | 0.0 % | 33.3 % | 33.3 % | 8.00 / 8.00 / 8.00 |" in (out / "collisions.md").read_text()
+    row = "| outcome-main | 3 | 66.7 % | 0.0 % | 33.3 % | 33.3 % | 8.00 / 8.00 / 8.00 |"
+    assert row in (out / "collisions.md").read_text()
 
 
 def test_rescoring_reads_p_back_from_the_logged_term():
