@@ -52,9 +52,6 @@ class StackSpec:
 
 
 STRICT = ["--bump-preference", "1e-4"]
-# a flat preference over the bump, p(bump | C) = 1/2: its expected surprise is log 2 on every
-# step of every candidate, so the choice is the paper's two-term EFE on the outcome model's f
-FLAT = ["--bump-preference", "0.5"]
 
 # the methods of the paper's tables; read-only: take a changed copy with ``StackSpec.with_``
 METHODS: dict[str, StackSpec] = {
@@ -68,9 +65,12 @@ METHODS: dict[str, StackSpec] = {
     "outcome-strict": StackSpec(outcome=True, extra={"worldmodel": STRICT}),
     "outcome-extrinsic-strict": StackSpec(outcome=True, mode="only-extrinsic",
                                           extra={"worldmodel": STRICT}),
-    "outcome-nobump": StackSpec(outcome=True, extra={"worldmodel": FLAT}),
+    # the paper's two-term EFE on the outcome model's f: the bump term left out of G
+    "outcome-nobump": StackSpec(outcome=True, extra={"selector": ["--no-bump-term"]}),
     "outcome-extrinsic-nobump": StackSpec(outcome=True, mode="only-extrinsic",
-                                          extra={"worldmodel": FLAT}),
+                                          extra={"selector": ["--no-bump-term"]}),
+    # replanning every 16 steps in place of the paper's T_a = 32
+    "outcome-replan16": StackSpec(outcome=True, extra={"selector": ["--execute", "16"]}),
     # the paper's ablations (Table III) of the stack with the outcome model
     "outcome-rssm": StackSpec(world_model="rssm", outcome=True),
     "outcome-gsp": StackSpec(policy="gsp", outcome=True),

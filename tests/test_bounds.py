@@ -216,6 +216,18 @@ def test_the_outcome_ablations_swap_one_part_and_keep_the_outcome_model(tmp_path
     assert "--checkpoint" not in Stack(METHODS["outcome-cem"], tmp_path).commands()["policy"]
 
 
+def test_the_selector_variants_of_the_outcome_stack(tmp_path):
+    """nobump: the paper's two-term G on the outcome model; replan16: plans of 16 steps."""
+    for name, flags in (("outcome-nobump", ["--no-bump-term"]),
+                        ("outcome-extrinsic-nobump", ["--no-bump-term"]),
+                        ("outcome-replan16", ["--execute", "16"])):
+        cmds = Stack(METHODS[name], tmp_path).commands()
+        sel = cmds["selector"]
+        assert "--outcome" in cmds["worldmodel"], name
+        assert sel[sel.index(flags[0]):sel.index(flags[0]) + len(flags)] == flags, name
+        assert ("only-extrinsic" in sel) == ("extrinsic" in name), name
+
+
 # ------------------------------------------------------------------ one trial through eval nav
 
 

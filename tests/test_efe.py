@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from aifnav.models.efe import MODES, combine, precision, select
+from aifnav.models.efe import MODES, combine, iteration, precision, select
 
 
 def test_precision_values():
@@ -18,6 +18,13 @@ def test_precision_values():
     assert precision(-1e6) == pytest.approx(0.08)
     vals = [precision(n) for n in range(30)]
     assert all(a < b for a, b in zip(vals[:-1], vals[1:], strict=True))
+
+
+def test_the_schedule_keeps_its_pace_in_steps():
+    # the paper: n + 1 every T_a = 32 steps; plans of 16 steps reach it in twice the decisions
+    assert iteration(7, 32) == 7
+    assert iteration(14, 16) == 7 and iteration(3, 16) == 1.5
+    assert precision(iteration(14, 16)) == precision(7)
 
 
 def test_combine_modes():

@@ -156,18 +156,3 @@ def test_a_stricter_bump_preference_rescores_the_same_predicted_bump():
     with pytest.raises(ValueError, match="bump_preference"):
         Engine.load(*args, device="cpu", outcome=root / "outcome", bump_preference=1.5)
 
-
-def test_a_flat_bump_preference_scores_every_candidate_alike():
-    """ε = 1/2 (methods ``outcome-nobump``): the bump term is log 2 a step whatever the model
-    predicts, so G ranks the candidates by the paper's two terms alone."""
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parent.parent / "models"
-    flat = Engine.load(root / "mtrssm", root / "feature", device="cpu",
-                       outcome=root / "outcome", bump_preference=0.5)
-    rng = np.random.default_rng(1)
-    rgb = [rng.integers(0, 255, (240, 320, 3), dtype=np.uint8) for _ in range(2)]
-    cand = rng.uniform(-0.2, 0.3, (4, 16, 2)).astype(np.float32)
-    _, bump = flat.outcome_terms(rgb, cand, flat.feature(rgb[0]))
-    assert bump.shape == (4, 16)
-    np.testing.assert_allclose(bump, math.log(2.0), rtol=1e-6)

@@ -408,3 +408,20 @@ def test_a_queued_plan_whose_running_plan_was_dropped_is_planned_again_at_once(n
         assert plans[2].after == "" and stand.efe_requests[2].prefix is None
     finally:
         sel.close()
+
+
+def test_the_plan_length_is_an_option_within_the_candidates():
+    import argparse
+
+    import pydantic
+
+    from services.selector.service import add_args
+
+    parser = argparse.ArgumentParser()
+    add_args(parser)
+    assert parser.parse_args([]).execute == 32
+    assert parser.parse_args(["--execute", "16"]).execute == 16
+    assert SelectorConfig(t_a=16).t_a == 16
+    for bad in (0, 65):
+        with pytest.raises(pydantic.ValidationError, match="t_a"):
+            SelectorConfig(t_a=bad)

@@ -50,7 +50,7 @@ log = logging.getLogger("aifnav.eval.nav")
 
 METHODS = ("ours", "only-extrinsic", "only-epistemic", "rssm", "gsp", "cem", "outcome",
            "outcome-extrinsic", "outcome-strict", "outcome-extrinsic-strict", "outcome-nobump",
-           "outcome-extrinsic-nobump", "outcome-rssm",
+           "outcome-extrinsic-nobump", "outcome-replan16", "outcome-rssm",
            "outcome-gsp", "outcome-cem",
            "random", "oracle", "render", "render-extrinsic", "render-bump",
            "render-extrinsic-bump")

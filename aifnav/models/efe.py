@@ -18,8 +18,17 @@ import math
 
 import numpy as np
 
+from aifnav.presets import T_A
+
 MODES = ("full", "only-extrinsic", "only-epistemic")
 PREC_MIN, PREC_MAX, PREC_SLOPE, PREC_MID = 0.08, 3.0, 0.6, 10.0
+
+
+def iteration(decisions: int, t_a: int) -> float:
+    """The inference iteration n of the precision schedule after ``decisions`` plans of ``t_a``
+    steps each: the paper increments n every T_a = 32 steps, so a selector that replans sooner
+    (``--execute``) keeps the schedule's pace in steps, not in decisions."""
+    return decisions * t_a / T_A
 
 
 def precision(n: int | float) -> float:

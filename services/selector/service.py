@@ -49,7 +49,8 @@ class SelectorConfig(BaseModel):
     robot: str = protocol.DEFAULT_ROBOT
     mode: str = "full"  # full | only-extrinsic | only-epistemic
     num_candidates: int = presets.NUM_CANDIDATES
-    t_a: int = presets.T_A
+    # steps of the chosen candidate executed before the next decision (the paper's T_a = 32)
+    t_a: int = Field(default=presets.T_A, ge=1, le=presets.T_F)
     M: int = 5
     N: int = 5
     dt: float = presets.DT
@@ -429,8 +430,10 @@ class Selector:
                                 min_belief_step=cur.step, episode=episode, prefix=rest),
             protocol.EfeReply, self.cfg.efe_timeout)
         t2 = time.perf_counter()
-        # 3. Select: G = -epistemic + precision(n) * extrinsic (+ bump), argmin.
-        G = efe.combine(terms.epistemic, terms.extrinsic, n, self.cfg.mode,
+        # 3. Select: G = -epistemic + precision(n) * extrinsic (+ bump), argmin; the schedule
+        #    keeps the paper's pace in steps whatever the plan length (efe.iteration).
+        it = efe.iteration(n, self.cfg.t_a)
+        G = efe.combine(terms.epistemic, terms.extrinsic, it, self.cfg.mode,
                         terms.bump if self.cfg.bump_term else None)
         chosen = efe.select(G)
         actions = futures[chosen, : self.cfg.t_a]
@@ -452,7 +455,7 @@ class Selector:
             self.horizon = futures.shape[1]
         t3 = time.perf_counter()
         self._set_report(
-            status="ok", reason="", step=cur.step, precision=float(efe.precision(n)), plan=plan,
+            status="ok", reason="", step=cur.step, precision=float(efe.precision(it)), plan=plan,
             candidates=proposal.candidates, epistemic=terms.epistemic, extrinsic=terms.extrinsic,
             bump=terms.bump if self.cfg.bump_term else None,
             G=np.asarray(G, np.float32), chosen=chosen, policy_kind=proposal.policy_kind,
@@ -479,6 +482,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--M", type=int, default=None, help="higher-level samples per step")
     parser.add_argument("--N", type=int, default=None, help="lower-level samples per M")
     parser.add_argument("--candidates", type=int, default=presets.NUM_CANDIDATES)
+    parser.add_argument("--execute", type=int, default=presets.T_A, metavar="K",
+                        help=f"steps of the chosen candidate executed before the next decision "
+                             f"(T_a, the paper's {presets.T_A}); the precision schedule keeps "
+                             f"its pace in steps")
     parser.add_argument("--overlap", type=int, default=None, metavar="K",
                         help="plan the next sequence when K plan steps remain (default: "
                              "adaptive, as many as the recent decisions took; 0 in lockstep)")
@@ -498,7 +505,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = SelectorConfig(robot=args.robot, mode=args.efe_mode, M=args.M or m, N=args.N or n,
                          num_candidates=args.candidates, overlap=args.overlap, seed=args.seed,
                          efe_timeout=args.efe_timeout, propose_timeout=args.propose_timeout,
-                         bump_term=args.bump_term)
+                         bump_term=args.bump_term, t_a=args.execute)
     stop = transport.StopFlag().install()
     with transport.open_session(transport.config_from_args(args)) as session:
         selector = Selector(session, cfg).start()
