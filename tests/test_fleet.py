@@ -106,7 +106,8 @@ def test_efe_requests_that_arrive_together_are_one_batch_and_equal_each_robot_al
     threads += [_ask(b, r, _request(k, min_belief_step=2), got) for k, r in enumerate(ROBOTS)]
     for t in threads:
         t.join(30)
-    assert rec.passes == [[5], [2, 3, 4]], rec.passes
+    # r0–r2 ask within microseconds of each other: one pass, in whatever order they arrived
+    assert [sorted(p) for p in rec.passes] == [[5], [2, 3, 4]], rec.passes
     for k, r in enumerate(ROBOTS):
         (reply,) = got[r]
         req = _request(k)
