@@ -52,13 +52,18 @@ class StackSpec:
 
 
 STRICT = ["--bump-preference", "1e-4"]
+# CEM scores hundreds of sequences a proposal: the selector waits that long for it
+CEM_SELECTOR = {"selector": ["--propose-timeout", "900"]}
 
-# the methods of the paper's tables; read-only: take a changed copy with ``StackSpec.with_``
+# the methods of the paper's tables, in the order tables list them; read-only: take a changed
+# copy with ``StackSpec.with_``
 METHODS: dict[str, StackSpec] = {
     "ours": StackSpec(),
     "only-extrinsic": StackSpec(mode="only-extrinsic"),
     "only-epistemic": StackSpec(mode="only-epistemic"),
     "rssm": StackSpec(world_model="rssm"),
+    "gsp": StackSpec(policy="gsp"),
+    "cem": StackSpec(policy="cem", extra=CEM_SELECTOR),
     "outcome": StackSpec(outcome=True),
     "outcome-extrinsic": StackSpec(outcome=True, mode="only-extrinsic"),
     # a stricter preference for not bumping, p(bump | C) = 1e-4 in place of 1e-2 (bump.py)
@@ -74,10 +79,7 @@ METHODS: dict[str, StackSpec] = {
     # the paper's ablations (Table III) of the stack with the outcome model
     "outcome-rssm": StackSpec(world_model="rssm", outcome=True),
     "outcome-gsp": StackSpec(policy="gsp", outcome=True),
-    "outcome-cem": StackSpec(policy="cem", outcome=True,
-                             extra={"selector": ["--propose-timeout", "900"]}),
-    "gsp": StackSpec(policy="gsp"),
-    "cem": StackSpec(policy="cem", extra={"selector": ["--propose-timeout", "900"]}),
+    "outcome-cem": StackSpec(policy="cem", outcome=True, extra=CEM_SELECTOR),
     # the bounds (sim only): the same candidates and selector, scored by the sim's truth
     "random": StackSpec(bound="random"),
     "oracle": StackSpec(bound="oracle"),

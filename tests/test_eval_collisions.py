@@ -48,9 +48,11 @@ def candidates(*commands, steps=8):
 def test_re_driven_onsets_and_a_contact_already_made(wall):
     room, before, touching = wall
     cand = candidates(FORWARD, REVERSE, TURN)
-    np.testing.assert_array_equal(collisions.drive_candidates(room, before, cand, 8), [1, 0, 0])
+    np.testing.assert_array_equal(collisions.drive_candidates(room, before, cand, 8)[0],
+                                  [1, 0, 0])
     # standing against the wall, pushing on is the trial's old collision, not a new one
-    np.testing.assert_array_equal(collisions.drive_candidates(room, touching, cand, 8), [0, 0, 0])
+    np.testing.assert_array_equal(collisions.drive_candidates(room, touching, cand, 8)[0],
+                                  [0, 0, 0])
 
 
 def test_a_run_folder_is_split_by_cause(wall, tmp_path):

@@ -44,7 +44,7 @@ import numpy as np
 from aifnav.atomic import write_text
 from aifnav.eval.bounds import Rooms, place
 from aifnav.eval.truth import rollout
-from aifnav.models.worldmodel.bump import expected_surprise
+from aifnav.models.worldmodel.bump import bump_probability, expected_surprise
 from aifnav.presets import T_A
 from aifnav.sim.geodesic import GoalDistance
 
@@ -78,25 +78,26 @@ def classify(bumped: np.ndarray, risk: np.ndarray | None, chosen: int) -> str:
 
 
 def drive_candidates(room, pose, candidates: np.ndarray, steps: int,
-                     dist: GoalDistance | None = None) -> np.ndarray | tuple[np.ndarray, ...]:
+                     dist: GoalDistance | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """True contact onsets (C,) of each candidate's first ``steps`` future actions from ``pose``
     (``candidates`` (C, 2 + T_F, 2): the policy's two past actions first). A pose inside the
     touching band is taken as still in the contact the robot made there: the trial counted that
     one already (the log does not say whether the robot touched, only where it stood). With
-    ``dist``, also each candidate's progress (C,): the distance to the goal it gains, m."""
+    ``dist``, each candidate's progress (C,) too: the distance to the goal it gains, m (else
+    None)."""
     start = place(room, tuple(float(v) for v in pose))
     touching = room.query.min_dist(start) < room.query.margin
     paths = [rollout(room, start, c[2:2 + steps], in_contact=touching) for c in candidates]
     hits = np.asarray([r.onsets.sum() for r in paths])
     if dist is None:
-        return hits
+        return hits, None
     return hits, np.asarray([dist(start) - dist(tuple(r.poses[-1])) for r in paths])
 
 
 def rescore(G: np.ndarray, bump: np.ndarray, logged: float, eps: float) -> np.ndarray:
     """G (C,) with the bump term (C, T) of preference ``logged`` replaced by that of ``eps``."""
-    p = (bump + np.log1p(-logged)) / (np.log1p(-logged) - np.log(logged))
-    return G - bump.mean(-1) + expected_surprise(np.clip(p, 0.0, 1.0), eps).mean(-1)
+    p = np.clip(bump_probability(bump, logged), 0.0, 1.0)
+    return G - bump.mean(-1) + expected_surprise(p, eps).mean(-1)
 
 
 def analyse_run(run: Path, rooms: Rooms, steps: int, preferences=(),
@@ -131,11 +132,10 @@ def analyse_run(run: Path, rooms: Rooms, steps: int, preferences=(),
             for k in range(len(d["chosen"])):
                 if not np.isfinite(d["pose"][k]).all():
                     continue
-                hits = drive_candidates(room, d["pose"][k], d["candidates"][k], steps, dist)
-                if dist is not None:
-                    hits, progress = hits
+                hits, progress = drive_candidates(room, d["pose"][k], d["candidates"][k],
+                                                  steps, dist)
                 chosen = int(d["chosen"][k])
-                if dist is not None and bump is not None:
+                if progress is not None and bump is not None:
                     for eps, acc in sweep.items():
                         pick = int(np.argmin(rescore(d["G"][k], d["bump"][k], logged, eps)))
                         acc[0] += hits[pick] > 0

@@ -48,12 +48,7 @@ from services.client.service import open_client
 
 log = logging.getLogger("aifnav.eval.nav")
 
-METHODS = ("ours", "only-extrinsic", "only-epistemic", "rssm", "gsp", "cem", "outcome",
-           "outcome-extrinsic", "outcome-strict", "outcome-extrinsic-strict", "outcome-nobump",
-           "outcome-extrinsic-nobump", "outcome-replan16", "outcome-rssm",
-           "outcome-gsp", "outcome-cem",
-           "random", "oracle", "render", "render-extrinsic", "render-bump",
-           "render-extrinsic-bump")
+METHODS = tuple(STACKS)  # every method and bound a stack can run, in table order
 # the bounds, as every table labels them (never methods: they read the sim's truth)
 BOUNDS = {"random": "bound: random pick among the candidates",
           "render": "bound: paper's EFE on rendered frames (perfect imagination)",
@@ -70,7 +65,7 @@ def trial_specs(setting: str, trials: int, seed: int = 0, method: str = "ours"):
     specs = []
     if setting == "main":
         cases = pt.CASES
-        if method in ("cem", "outcome-cem"):  # the paper ran CEM on the nine no-uncertainty cases
+        if STACKS[method].policy == "cem":  # the paper ran CEM on the nine no-uncertainty cases
             cases = [c for c in cases if not c.exploration]
         for c in cases:
             s, g = pt.PATTERNS[c.start], pt.PATTERNS[c.goal]

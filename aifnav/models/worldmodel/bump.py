@@ -45,6 +45,12 @@ def expected_surprise(p, eps: float):
     return -p * math.log(eps) - (1.0 - p) * math.log1p(-eps)
 
 
+def bump_probability(surprise, eps: float):
+    """The p that :func:`expected_surprise` turned into ``surprise`` under ``eps`` (its inverse,
+    linear in p), e.g. to read a logged term under another preference."""
+    return (surprise + math.log1p(-eps)) / (math.log1p(-eps) - math.log(eps))
+
+
 def bump_surprise(model, b: Belief) -> torch.Tensor:
     """Expected surprise of the bump modality under the preference C, (…,) nats."""
     return expected_surprise(torch.sigmoid(bump_logit(model, b)), model.cfg.bump_preference)
