@@ -622,6 +622,9 @@ class PlanReport(Message):
     method_json: str = Field(default="", max_length=MAX_METHOD_JSON)
     method_mismatch: dict[str, str] = Field(default_factory=dict)
     timings_ms: dict[str, float] = Field(default_factory=dict)
+    # the bridge's collision monitor verdict on the observation this report was made on (an
+    # ``ok`` report: the one its decision began from), '' none: why the bridge cut the last plan
+    monitor: str = Field(default="", max_length=MAX_TEXT_CHARS)
     stamp: float = 0.0
 
 

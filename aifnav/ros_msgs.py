@@ -25,7 +25,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from aifnav.image import resize
-from aifnav.protocol import ProtocolError
+from aifnav.protocol import ProtocolError, Scan
 
 DISTROS: dict[str, Stores] = {"humble": Stores.ROS2_HUMBLE, "jazzy": Stores.ROS2_JAZZY}
 DEFAULT_DISTRO = "humble"
@@ -397,3 +397,20 @@ def decode_scan(data: bytes, distro: str = DEFAULT_DISTRO) -> dict:
     return {"angle_min": head["angle_min"], "angle_increment": head["angle_increment"],
             "range_min": head["range_min"], "range_max": head["range_max"], "ranges": ranges,
             "stamp": from_time(msg.header.stamp)}
+
+
+def decode_scan_in_base(data: bytes, mount: tuple[float, float, float],
+                        distro: str = DEFAULT_DISTRO) -> Scan:
+    """``sensor_msgs/msg/LaserScan`` CDR → :class:`aifnav.protocol.Scan` in the base frame of a
+    LiDAR at ``mount`` = (x, y, yaw) there (the TurtleBot 4's ``rplidar_link``: 4 cm behind the
+    centre, a quarter turn): the mount's yaw added to the angles, its (x, y) the origin. The one
+    conversion of the ros2 backend and the bag importer; a bad scan is a ProtocolError."""
+    d = decode_scan(data, distro=distro)
+    x, y, yaw = mount
+    angle = math.remainder(d["angle_min"] + yaw, 2 * math.pi)
+    try:
+        return Scan(angle_min=angle, angle_increment=d["angle_increment"],
+                    range_min=d["range_min"], range_max=d["range_max"], ranges=d["ranges"],
+                    origin=(x, y), stamp=d["stamp"])
+    except ValueError as exc:  # pydantic's ValidationError is one
+        raise ProtocolError(f"{LASER_SCAN}: {exc}") from exc

@@ -36,6 +36,7 @@ class StackSpec:
     seed: int = 0
     lease_ms: int | None = None
     contact: str = "reflex"  # the sim's contact model (aifnav.sim.room.CONTACT_MODELS)
+    monitor: bool | None = None  # the bridge's collision monitor (None: the bridge's default)
 
     def with_(self, models: str | Path | None = None, **changes) -> StackSpec:
         """A copy with ``changes`` (``models`` None: keep this one's)."""
@@ -76,11 +77,12 @@ class Stack:
         worldmodel = ["serve", "worldmodel"]
         if s.method.world_model.bound is not None:
             worldmodel = ["serve", "bound", "--seed", str(s.seed), "--contact", s.contact]
+        monitor = [] if s.monitor is None else ["--monitor" if s.monitor else "--no-monitor"]
         cmds = {
             "router": ["router", *self._zenoh(listen=True)],
             "bridge": ["serve", "bridge", "--backend", "sim", "--robot", s.robot,
                        "--lockstep" if s.lockstep else "--realtime", "--contact", s.contact,
-                       *self._zenoh()],
+                       *monitor, *self._zenoh()],
             "worldmodel": [*worldmodel, *the_method, "--robot", s.robot, *self._zenoh()],
             "policy": ["serve", "policy", *the_method, "--robot", s.robot, *self._zenoh()],
             "selector": ["serve", "selector", *the_method, "--robot", s.robot,

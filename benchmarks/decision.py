@@ -74,15 +74,19 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def matmul_rate(device: torch.device, n: int = 2048, repeats: int = 5) -> float:
-    """Measured dense fp32 matmul GFLOP/s (the 'peak' a decision is compared with)."""
+def matmul_rate(device: torch.device, n: int = 1024, seconds: float = 0.3) -> float:
+    """Measured dense fp32 matmul GFLOP/s (the 'peak' a decision is compared with), timed over
+    at least ``seconds`` (a fixed count took 2.7 s on one CPU thread, a test's whole budget)."""
     a = torch.randn(n, n, device=device)
     b = torch.randn(n, n, device=device)
     a @ b
     sync(device)
-    t0 = time.perf_counter()
-    for _ in range(repeats):
+    repeats, t0 = 0, time.perf_counter()
+    while repeats < 3 or time.perf_counter() - t0 < seconds:
         a @ b
+        repeats += 1
+        if repeats % 8 == 0:
+            sync(device)
     sync(device)
     return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
 

@@ -150,6 +150,7 @@ def test_collect_own_records_each_task_from_the_observations(stack, tmp_path):
     (a, b), = ds.episodes  # one task, one episode: rows of frames 0 … 11
     assert (a, b) == (0, 12)
     assert ds.frames((60, 80)).shape == (12, 60, 80, 3) and ds.pose_gt is None
+    assert ds.has_scan.all()  # the sim bridge's LiDAR, from each observation
     assert ds.meta["method_label"] == cfg.label() and ds.meta["source"].startswith("own use")
     # a_t is the command that followed frame t: the first plan's first steps
     assert np.abs(ds.actions).sum() > 0 and ds.actions.shape == (12, 2)

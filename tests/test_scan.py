@@ -217,6 +217,27 @@ def test_monitor_lets_the_robot_back_away_or_turn_in_the_zone():
     assert m.check((0.1, 0.0), close).action == STOP
 
 
+def _wall_right(clearance: float, n: int = 360) -> np.ndarray:
+    """Ranges from the centre of a footprint ``clearance`` m beside a wall on its right."""
+    a = -math.pi + 2 * math.pi / n * np.arange(n)
+    d = ROBOT_RADIUS + clearance
+    with np.errstate(divide="ignore"):
+        r = np.where(np.sin(a) < -1e-6, -d / np.sin(a), np.inf)
+    return np.where(r <= 12.0, r, np.inf).astype(np.float32)
+
+
+def test_monitor_lets_the_robot_drive_along_a_wall_in_the_zone_but_not_nearer():
+    m = CollisionMonitor()
+    beside = _scan(_wall_right(0.04))  # in the stop zone (0.05 m), parallel to the wall
+    assert m.check((0.3, 0.0), beside).action != STOP  # along it: never nearer than now
+    assert m.check((0.3, 0.6), beside).action != STOP  # curving away
+    into = m.check((0.3, -1.5), beside)  # curving into it
+    assert into.action == STOP and "right" in into.reason
+    # creeping nearer by less than the tolerance a step ends at the hard margin
+    assert m.check((0.3, -0.8), _scan(_wall_right(0.05))).action != STOP
+    assert m.check((0.3, -0.8), _scan(_wall_right(0.022))).action == STOP
+
+
 def test_monitor_ignores_the_robots_own_parts_and_one_stray_return():
     m = CollisionMonitor()
     r = np.full(360, np.inf, np.float32)

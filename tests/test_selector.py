@@ -518,5 +518,8 @@ def test_a_plan_the_collision_monitor_stopped_is_over_at_once(net):
             monitor="stop: obstacle 0.21 m ahead").encode())
         second = _wait(lambda: len(plans) > 1 and plans[1], timeout=3.0)  # not after stall_s
         assert second.after == ""
+        # the report of the decision made there says why (aifnav plan, the view)
+        rep = _wait(lambda: (r := _report(b)).n == 1 and r.status == "ok" and r)
+        assert rep.monitor == "stop: obstacle 0.21 m ahead"
     finally:
         sel.close()

@@ -100,12 +100,16 @@ def test_pressing_against_a_stool_is_one_collision(create3):
         room.step(MAX_LINEAR, 0.0)
     assert room.collisions == 1 and room.last_blocked
     centre_gap = math.hypot(room.pose[0] - stool.x, room.pose[1] - stool.y)
-    assert centre_gap >= ROBOT_RADIUS + 0.17 - 1e-3  # never inside the stool's seat
+    # under the seat's edge (0.41 m up: above the 0.36 m robot) and stopped by the two near
+    # legs (at ±45°, 0.12 m from the centre, 1.5 cm thick), within the 2 cm touching band
+    leg = 0.12 * math.cos(math.pi / 4)
+    touching = leg + math.sqrt((ROBOT_RADIUS + 0.015) ** 2 - leg**2)
+    assert touching - 1e-3 <= centre_gap < touching + 0.02
 
 
 def test_reset_rejects_poses_in_collision_or_outside(room):
     with pytest.raises(ValueError, match="in collision with.*table"):
-        room.reset((2.35, 2.95, 0.0))
+        room.reset((2.65, 3.55, 0.0))  # on a leg (the robot fits under the top)
     with pytest.raises(ValueError, match="outside the room"):
         room.reset((-1.0, 3.0, 0.0))
     with pytest.raises(ValueError, match="pose must be"):

@@ -22,6 +22,11 @@ DESIGN §4), the rate the paper's teleop data has (Section IV-B):
 - **collision** at t: a bump *onset* (a ``BUMP`` hazard after none for ``bump_gap`` 0.5 s, the
   Create 3 repeats the hazard while the bumper stays pressed) received in ``[t_k, t_k + dt)`` —
   what ``collision.u1`` means ("a contact began during step t") and how the sim counts contacts.
+- **scan** at t (optional, ``/scan``): the latest LaserScan received at or before ``t_k`` and no
+  older than ``SCAN_MAX_AGE`` (0.5 s: under three of the A1M8's 5.5 Hz scans missed), turned into
+  the base frame as the ros2 backend turns it (:func:`aifnav.ros_msgs.decode_scan_in_base`);
+  none for that row when older. A scan that does not decode, or whose geometry differs from the
+  first scan's (a dataset has one), is dropped with a warning, as the backend drops a bad one.
 
 Frames are fitted to the 240×320 camera size (:func:`aifnav.ros_msgs.fit_camera`) and stored at
 the requested sizes. The dataset is written atomically and has no ``pose_gt`` (a real robot has no
@@ -38,12 +43,14 @@ from pathlib import Path
 
 import numpy as np
 
-from aifnav import ros_msgs
+from aifnav import protocol, ros_msgs
 from aifnav.presets import CAMERA_HW, DT
+from aifnav.sim.lidar import MOUNT_X, MOUNT_YAW
 
 log = logging.getLogger(__name__)
 
 DEFAULT_IMAGE_TOPIC = "/oakd/rgb/preview/image_raw"
+SCAN_MAX_AGE = 0.5  # s, the oldest scan a frame is paired with (see the module docstring)
 
 
 def parse_sizes(text: str) -> list[tuple[int, int]]:
@@ -66,6 +73,10 @@ class ImportConfig:
     cmd_topic: str = "/cmd_vel"
     odom_topic: str = "/odom"
     hazard_topic: str | None = "/hazard_detection"  # None or absent from the bag: no collisions
+    scan_topic: str | None = "/scan"  # None or absent from the bag: no scans
+    scan_max_age: float = SCAN_MAX_AGE  # s
+    # the LiDAR's (x, y, yaw) in the base frame: the TurtleBot 4's rplidar_link, as the backend's
+    scan_mount: tuple[float, float, float] = (MOUNT_X, 0.0, MOUNT_YAW)
     rate: float = 1.0 / DT  # Hz
     sizes: list[tuple[int, int]] = field(default_factory=lambda: [(120, 160), (60, 80)])
     action: str = "mean"  # "mean" | "latest" cmd_vel within a step
@@ -79,6 +90,8 @@ class ImportConfig:
             raise ValueError(f"rate must be positive, got {self.rate}")
         if self.action not in ("mean", "latest"):
             raise ValueError(f"action must be 'mean' or 'latest', got {self.action!r}")
+        if not self.scan_max_age >= 0:
+            raise ValueError(f"scan_max_age must be >= 0, got {self.scan_max_age}")
 
 
 @dataclass
@@ -93,6 +106,8 @@ class Streams:
     odom: np.ndarray  # (O, 3) x, y, yaw
     bump_t: np.ndarray  # (K,) bump onsets
     t_base: int  # ns, bag time of 0.0
+    scan_t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (S,) sorted
+    scans: list[protocol.Scan] = field(default_factory=list)  # (S,) in the base frame
 
 
 @dataclass
@@ -105,6 +120,7 @@ class StepPlan:
     actions: np.ndarray  # (N, 2)
     odom: np.ndarray  # (N, 3)
     collision: np.ndarray  # (N,) bool
+    scan_index: np.ndarray | None = None  # (N,) index into the scans, -1: none fresh enough
 
 
 def _connection(reader, topic: str, allowed: tuple[str, ...], what: str):
@@ -134,10 +150,17 @@ def read_streams(reader, cfg: ImportConfig) -> tuple[Streams, list]:
                                     "hazard")
         except ValueError as exc:
             log.warning("%s; importing without collisions", exc)
+    scan_conns = []
+    if cfg.scan_topic:
+        try:
+            scan_conns = _connection(reader, cfg.scan_topic, (ros_msgs.LASER_SCAN,), "scan")
+        except ValueError as exc:
+            log.warning("%s; importing without scans", exc)
     kinds = {c.id: k for k, cs in (("img", img_conns), ("cmd", cmd_conns), ("odom", odom_conns),
-                                   ("haz", haz_conns)) for c in cs}
-    rows: dict[str, list] = {"img": [], "cmd": [], "odom": [], "haz": []}
-    conns = img_conns + cmd_conns + odom_conns + haz_conns
+                                   ("haz", haz_conns), ("scan", scan_conns)) for c in cs}
+    rows: dict[str, list] = {"img": [], "cmd": [], "odom": [], "haz": [], "scan": []}
+    bad_scans: list[str] = []
+    conns = img_conns + cmd_conns + odom_conns + haz_conns + scan_conns
     total = sum(c.msgcount for c in conns)
     for conn, t_ns, raw in tqdm(reader.messages(connections=conns), total=total,
                                 desc="scan bag", unit="msg"):
@@ -149,6 +172,12 @@ def read_streams(reader, cfg: ImportConfig) -> tuple[Streams, list]:
             rows["cmd"].append((t_ns, *ros_msgs.decode_twist(raw, stamped, cfg.distro)))
         elif kind == "odom":
             rows["odom"].append((t_ns, *ros_msgs.decode_odometry(raw, cfg.distro)[:3]))
+        elif kind == "scan":
+            try:
+                rows["scan"].append((t_ns, ros_msgs.decode_scan_in_base(raw, cfg.scan_mount,
+                                                                        cfg.distro)))
+            except protocol.ProtocolError as exc:
+                bad_scans.append(str(exc))
         else:
             rows["haz"].append((t_ns, ros_msgs.count_bumps(ros_msgs.decode_hazards(raw,
                                                                                   cfg.distro))))
@@ -169,8 +198,35 @@ def read_streams(reader, cfg: ImportConfig) -> tuple[Streams, list]:
     cmd_t, cmd = arr("cmd", 2)
     odom_t, odom = arr("odom", 3)
     haz_t, bumps = arr("haz", 1)
+    scan_t, scans = _one_geometry(rows["scan"], bad_scans, cfg.scan_topic)
     return Streams(image_t, read_order[:, 0].astype(np.int64), cmd_t, cmd, odom_t, odom,
-                   bump_onsets(haz_t, bumps[:, 0] > 0, cfg.bump_gap), t_base), img_conns
+                   bump_onsets(haz_t, bumps[:, 0] > 0, cfg.bump_gap), t_base,
+                   (scan_t - t_base) * 1e-9, scans), img_conns
+
+
+def _one_geometry(rows: list, bad: list[str], topic: str | None) -> tuple[np.ndarray, list]:
+    """The (time-sorted) scans of the first scan's geometry, a dataset's one; the others and
+    the ``bad`` ones (their errors) are dropped with a warning."""
+    from aifnav.data.dataset import ScanGeometry
+
+    if bad:
+        log.warning("%s: %d scans dropped, not valid LaserScans; the first: %s", topic,
+                    len(bad), bad[0])
+    if not rows:
+        return np.zeros(0, np.int64), []
+    first = ScanGeometry.of(rows[0][1])
+    keep, other = [], []
+    for row in rows:
+        try:
+            first.check(row[1])
+        except ValueError as exc:
+            other.append(str(exc))
+            continue
+        keep.append(row)
+    if other:
+        log.warning("%s: %d of %d scans dropped, not of the first scan's geometry %s; the "
+                    "first: %s", topic, len(other), len(rows), first, other[0])
+    return np.asarray([t for t, _ in keep], np.int64), [scan for _, scan in keep]
 
 
 def bump_onsets(t: np.ndarray, bumped: np.ndarray, gap: float) -> np.ndarray:
@@ -227,7 +283,18 @@ def plan_steps(s: Streams, cfg: ImportConfig) -> StepPlan:
             actions[k] = s.cmd[a:b].mean(axis=0) if cfg.action == "mean" else s.cmd[b - 1]
     blo = np.searchsorted(s.bump_t, t, side="left")
     bhi = np.searchsorted(s.bump_t, t + dt, side="left")
-    return StepPlan(episodes, t, image_index, actions, interp_odom(s.odom_t, s.odom, t), bhi > blo)
+    return StepPlan(episodes, t, image_index, actions, interp_odom(s.odom_t, s.odom, t), bhi > blo,
+                    pair_scans(s.scan_t, t, cfg.scan_max_age))
+
+
+def pair_scans(scan_t: np.ndarray, t: np.ndarray, max_age: float) -> np.ndarray:
+    """(N,) index of the latest scan received at or before each ``t`` and at most ``max_age``
+    s before it; -1 where there is none."""
+    if not len(scan_t):
+        return np.full(len(t), -1, np.int64)
+    k = np.searchsorted(scan_t, t, side="right") - 1
+    fresh = (k >= 0) & (t - scan_t[np.maximum(k, 0)] <= max_age)
+    return np.where(fresh, k, -1)
 
 
 def import_bag(bag: str | Path, out: str | Path, cfg: ImportConfig | None = None) -> Path:
@@ -244,6 +311,8 @@ def import_bag(bag: str | Path, out: str | Path, cfg: ImportConfig | None = None
         meta = {"source": "rosbag2", "bag": str(Path(bag).resolve()), "image_topic":
                 cfg.image_topic, "cmd_topic": cfg.cmd_topic, "odom_topic": cfg.odom_topic,
                 "hazard_topic": cfg.hazard_topic, "action_rule": cfg.action, "fit": cfg.fit,
+                "scan_topic": cfg.scan_topic, "scan_max_age": cfg.scan_max_age,
+                "scan_mount": list(cfg.scan_mount),
                 "bag_t0_ns": int(streams.t_base),
                 "step_times": [round(float(t), 6) for t in plan.times]}
         ep_starts = {s for s, _ in plan.episodes}
@@ -267,8 +336,9 @@ def import_bag(bag: str | Path, out: str | Path, cfg: ImportConfig | None = None
                 while k < n and need[k] in pending:  # a stalled camera repeats a frame
                     if k in ep_starts:
                         writer.begin_episode()
+                    j = plan.scan_index[k]
                     writer.add(pending[need[k]], plan.actions[k], plan.odom[k],
-                               bool(plan.collision[k]))
+                               bool(plan.collision[k]), scan=streams.scans[j] if j >= 0 else None)
                     uses[need[k]] -= 1
                     if uses[need[k]] == 0:
                         del pending[need[k]]
@@ -276,8 +346,8 @@ def import_bag(bag: str | Path, out: str | Path, cfg: ImportConfig | None = None
                     bar.update(1)
             if k != n:
                 raise RuntimeError(f"{cfg.image_topic!r}: image stream ended at step {k} of {n}")
-    log.info("wrote %s: %d steps in %d episodes, %d collisions", out, n, len(plan.episodes),
-             int(plan.collision.sum()))
+    log.info("wrote %s: %d steps in %d episodes, %d collisions, %d with a scan", out, n,
+             len(plan.episodes), int(plan.collision.sum()), int((plan.scan_index >= 0).sum()))
     return Path(out)
 
 
@@ -294,6 +364,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--odom-topic", default="/odom")
     parser.add_argument("--hazard-topic", default="/hazard_detection",
                         help="HazardDetectionVector topic; '' for none (no collisions)")
+    parser.add_argument("--scan-topic", default="/scan",
+                        help="LaserScan topic; '' for none (no scans)")
+    parser.add_argument("--scan-max-age", type=float, default=SCAN_MAX_AGE,
+                        help="s, the oldest scan paired with a frame (older: none)")
     parser.add_argument("--rate", type=float, default=1.0 / DT, help="Hz of the dataset grid")
     parser.add_argument("--sizes", default="120x160,60x80", help="frame sizes to store, HxW,...")
     parser.add_argument("--action", choices=("mean", "latest"), default="mean",
@@ -309,6 +383,7 @@ def run(args: argparse.Namespace) -> int:
                                                               else ""))
     cfg = ImportConfig(image_topic=image_topic, cmd_topic=args.cmd_topic,
                        odom_topic=args.odom_topic, hazard_topic=args.hazard_topic or None,
+                       scan_topic=args.scan_topic or None, scan_max_age=args.scan_max_age,
                        rate=args.rate, sizes=parse_sizes(args.sizes), action=args.action,
                        fit=args.fit, distro=args.distro)
     try:

@@ -4,8 +4,10 @@ The paper's training data: 15 sequences × 2,000 steps at 5 Hz of unguided roami
 the room. Here each episode starts at a random free pose (random heading) and the
 :class:`aifnav.sim.teleop.RoamingTeleop` drives; every step stores the frame, the command a_t
 executed from frame t to t+1, the odometry at frame t, whether a contact began during step t,
-and (sim only) the ground-truth pose for coverage and evaluation. The odometry frame restarts
-at (0, 0, 0) with every episode, as on the robot.
+and (sim only) the ground-truth pose for coverage and evaluation, and the RPLIDAR A1M8's scan at
+frame t (:mod:`aifnav.sim.lidar`, ~1.5 ms a scan; its noise has its own stream, so the frames,
+actions and odometry are those of a collection without it). The odometry frame restarts at
+(0, 0, 0) with every episode, as on the robot.
 
 Frames are stored at the sizes the models read (120×160 policy, 60×80 world model); the
 240×320 camera frame only if asked, since 30,000 of them are 7 GB.
@@ -54,12 +56,15 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--odom-noise", type=float, default=0.02)
     parser.add_argument("--bump-prob", type=float, default=0.0,
                         help="fraction of careless segments driven into an obstacle (bump data)")
+    parser.add_argument("--lidar", action=argparse.BooleanOptionalAction, default=True,
+                        help="record the simulated RPLIDAR A1M8's scan at every frame")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
 def collect(out: str | Path, episodes: int = 15, steps: int = 2000, seed: int = 0,
             sizes: list[tuple[int, int]] | None = None, variant: str = "main",
-            odom_noise: float = 0.02, progress: bool = True, bump_prob: float = 0.0) -> dict:
+            odom_noise: float = 0.02, progress: bool = True, bump_prob: float = 0.0,
+            lidar: bool = True) -> dict:
     """Record ``episodes`` × ``steps`` of roaming into the dataset ``out``; returns its summary."""
     import numpy as np
     from tqdm import tqdm
@@ -101,12 +106,13 @@ def collect(out: str | Path, episodes: int = 15, steps: int = 2000, seed: int = 
                 rgb = room.render()
                 render_s += time.perf_counter() - t
                 pose, odom = room.pose, room.odom
+                scan = room.scan() if lidar else None  # at frame t, as the bridge's frames
                 v, w = teleop.act()
                 t = time.perf_counter()
                 onset = room.step(v, w, DT)
                 step_s += time.perf_counter() - t
                 writer.add(rgb, room.last_command, odom, bool(onset), pose_gt=pose,
-                           blocked=room.last_blocked)
+                           blocked=room.last_blocked, scan=scan)
                 bar.update(1)
             collisions += room.collisions
             writer.end_episode()
@@ -131,7 +137,7 @@ def collect(out: str | Path, episodes: int = 15, steps: int = 2000, seed: int = 
 def run(args: argparse.Namespace) -> int:
     summary = collect(args.out, args.episodes, args.steps, args.seed, parse_sizes(args.sizes),
                       args.variant, args.odom_noise, progress=not args.no_progress,
-                      bump_prob=args.bump_prob)
+                      bump_prob=args.bump_prob, lidar=args.lidar)
     cov = summary["coverage"]
     print(f"wrote {args.out}: {args.episodes} episodes × {args.steps} steps "
           f"in {summary['seconds']} s")

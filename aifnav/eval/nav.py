@@ -170,13 +170,15 @@ def summarize(rows: list[dict]) -> dict:
             "collisions": mean("collisions"),
             # steps against an obstacle or under the bump reflex (rows from before: not counted)
             "pressed": mean("pressed"),
+            # commands the bridge's collision monitor stopped (rows without it: not counted)
+            "monitor_stops": mean("monitor_stops"),
             "retried": sum(len(r.get("retries", [])) for r in rows),
             "steps": mean("steps")}
 
 
 HEADER = ["| method | success % (all) | Exp | NoExp | collisions / trial | pressed steps / trial "
-          "| mean steps | resolved method |",
-          "|---|---|---|---|---|---|---|---|"]
+          "| monitor stops / trial | mean steps | resolved method |",
+          "|---|---|---|---|---|---|---|---|---|"]
 
 METHOD_FILE = "method.json"  # the resolved method, beside trials.jsonl
 
@@ -188,7 +190,7 @@ def table_row(method: str, s: dict, label: str = "") -> str:
 
     return (f"| {BOUNDS.get(method, method)} | {f(s['success'])} | {f(s['exp'])} ({s['n_exp']}) "
             f"| {f(s['noexp'])} ({s['n_noexp']}) | {s['collisions']:.3f} | {f(s['pressed'])} "
-            f"| {s['steps']:.0f} | {label or '–'} |")
+            f"| {f(s.get('monitor_stops', float('nan')))} | {s['steps']:.0f} | {label or '–'} |")
 
 
 def method_label(folder: Path) -> str:
@@ -198,10 +200,10 @@ def method_label(folder: Path) -> str:
     return resolve(path).label() if path.exists() else ""
 
 
-def table_markdown(cfg: MethodConfig, setting: str, s: dict) -> str:
-    return "\n".join([f"### {cfg.name} — {setting} setting ({s['trials']} trials, "
-                      f"{s['retried']} retried)", "", *HEADER,
-                      table_row(cfg.name, s, cfg.label()), ""])
+def table_markdown(cfg: MethodConfig, setting: str, s: dict, monitor: bool = False) -> str:
+    name = cfg.name + (" + monitor" if monitor else "")
+    return "\n".join([f"### {name} — {setting} setting ({s['trials']} trials, "
+                      f"{s['retried']} retried)", "", *HEADER, table_row(name, s, cfg.label()), ""])
 
 
 def tables_markdown(out: Path, setting: str) -> str:
@@ -209,11 +211,12 @@ def tables_markdown(out: Path, setting: str) -> str:
     bounds (random, render, oracle), each over the trials it has."""
     order = [m for m in METHODS if m not in BOUNDS] + list(BOUNDS)
     rows = []
-    for method in order:
-        folder = out / f"{method}-{setting}"
+    for method, monitor in itertools.product(order, ("", "-monitor")):
+        folder = out / f"{method}-{setting}{monitor}"
         done = load_done(folder / "trials.jsonl")
         if done:
-            rows.append(table_row(method, summarize(list(done.values())), method_label(folder)))
+            name = method + (" + monitor" if monitor else "")
+            rows.append(table_row(name, summarize(list(done.values())), method_label(folder)))
     return "\n".join([f"### {setting} setting: the methods, then the bounds (sim only; trials "
                       f"in parentheses)", "", *HEADER, *rows, ""])
 
@@ -252,6 +255,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--contact", default=DEFAULT_CONTACT, choices=CONTACT_MODELS,
                         help="--launch: the sim's contact model (aifnav.sim.room; reflex: the "
                              "Create 3's bump reflex and backup limit); written in every row")
+    parser.add_argument("--monitor", action="store_true",
+                        help="--launch: the bridge's collision monitor on, as on a real robot "
+                             "(off in the sim by default); the trials go to METHOD-SETTING-monitor")
     parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
     parser.add_argument("--record", default=None, metavar="DIR",
                         help="record every trial as DIR/case_<case>_<trial>.mcap (Foxglove)")
@@ -273,7 +279,7 @@ def services(args: argparse.Namespace, cfg: MethodConfig, log_dir: Path, launch:
         # evaluation needs no dead-man)
         lease = None if args.lease_ms == presets.ZENOH_LEASE_MS else args.lease_ms
         spec = StackSpec(method=cfg, robot=args.robot, seed=args.seed, models=Path(args.models),
-                         lease_ms=lease, contact=args.contact)
+                         lease_ms=lease, contact=args.contact, monitor=args.monitor or None)
         stack = Stack(spec, log_dir).start()
         args.connect, args.mode, args.no_multicast_scouting = [stack.endpoint], "client", True
     session, client = open_client(args)
@@ -307,7 +313,7 @@ def method_of_folder(out: Path, cfg: MethodConfig) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = method_from_args(args)
-    out = Path(args.out) / f"{cfg.name}-{args.setting}"
+    out = Path(args.out) / f"{cfg.name}-{args.setting}{'-monitor' if args.monitor else ''}"
     (out / "plots").mkdir(parents=True, exist_ok=True)
     method_of_folder(out, cfg)
     jsonl = out / "trials.jsonl"
@@ -330,7 +336,8 @@ def run(args: argparse.Namespace) -> int:
             result = run_with_retries(client, spec, goal_rgb, lambda: next(ids),
                                       args.max_steps, in_goal_fn(spec), recorder=recorder)
             row = {**result.row(), "method": cfg.name, "method_label": cfg.label(),
-                   "setting": args.setting, "contact": args.contact, "seed": args.seed,
+                   "setting": args.setting, "contact": args.contact, "monitor": args.monitor,
+                   "seed": args.seed,
                    "reports": result.reports}
             with jsonl.open("a") as fh:
                 fh.write(json.dumps(row) + "\n")
@@ -348,7 +355,7 @@ def run(args: argparse.Namespace) -> int:
                      f" ({len(result.retries)} retries)" if result.retries else "")
     rows = list(load_done(jsonl).values())
     summary = summarize(rows)
-    md = table_markdown(cfg, args.setting, summary)
+    md = table_markdown(cfg, args.setting, summary, args.monitor)
     (out / "table.md").write_text(md)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     every = tables_markdown(Path(args.out), args.setting)

@@ -7,8 +7,9 @@ with the simulator's bump labels: no owner can collect that in their own room. W
 record is its camera, the commands it sent and its ``/hazard_detection``: this command runs the
 method on navigation tasks of its own (random free starts and goal views, drawn from seeds
 apart from every evaluation set's) and writes, from the observations alone, one dataset episode
-per task: frame o_t, the command a_t that followed it, the odometry, and whether a bump began
-during step t. No ground-truth pose is stored. Trained on it (``aifnav train outcome --data``,
+per task: frame o_t, the command a_t that followed it, the odometry, whether a bump began
+during step t, and the LiDAR scan the observation carried (none where it had none). No
+ground-truth pose is stored. Trained on it (``aifnav train outcome --data``,
 ``--init`` the model that drove), the outcome model improves over rounds of its own use.
 
 The observations carry a_{t−1} and the bump of step t−1 → t (``protocol.Observation``); a
@@ -68,8 +69,8 @@ class EpisodeRecorder:
                 self.obs[obs.step] = obs
 
     def rows(self, last_step: int):
-        """(frame, a_t, odom_t, bump during t) for t = 0 … up to the first gap or
-        ``last_step`` − 1 (the last frame has no command after it)."""
+        """(frame, a_t, odom_t, bump during t, scan at t or None) for t = 0 … up to the first
+        gap or ``last_step`` − 1 (the last frame has no command after it)."""
         with self.lock:
             obs = dict(self.obs)
         for t in itertools.count():
@@ -77,7 +78,7 @@ class EpisodeRecorder:
                 return
             o, nxt = obs[t], obs[t + 1]
             yield (o.image.to_array(f"obs[{t}].image"), nxt.action,
-                   (o.odom.x, o.odom.y, o.odom.yaw), nxt.collision)
+                   (o.odom.x, o.odom.y, o.odom.yaw), nxt.collision, o.scan)
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -147,8 +148,8 @@ def _record_task(args, client, spec, recorder, new_episode, writer: DatasetWrite
                               nav.in_goal_fn(spec))
     time.sleep(0.2)  # the last observations are in flight
     writer.begin_episode()
-    for frame, action, odom, bump in recorder.rows(result.steps):
-        writer.add(frame, action, odom, collision=bump)
+    for frame, action, odom, bump, scan in recorder.rows(result.steps):
+        writer.add(frame, action, odom, collision=bump, scan=scan)
     writer.end_episode()
     log.info("task %s: %s in %d steps, %d collisions", spec.case_id,
              "reached" if result.success else "not reached", result.steps, result.collisions)

@@ -53,6 +53,7 @@ class TrialResult:
     terms: list[dict] = field(default_factory=list)
     reason: str = ""
     pressed: int = 0  # steps spent against an obstacle or under the bump reflex (sim)
+    monitor_stops: int = 0  # commands the bridge's collision monitor stopped (at the last poll)
     # the attempts that failed for reasons of the infrastructure before this one, why each
     retries: list[str] = field(default_factory=list)
 
@@ -163,7 +164,7 @@ def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, reco
     last_progress, success, reason = time.monotonic(), False, ""
     reports: dict[int, dict] = {}
     terms: dict[int, dict] = {}
-    collisions = pressed = 0
+    collisions = pressed = monitor_stops = 0
     events: list[list[int]] | None = []  # per row of path: (onset, pressed); None: not sent
     while True:
         try:
@@ -175,6 +176,7 @@ def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, reco
         new = state.path.tolist() if state is not None and state.path is not None else []
         if state is not None:
             collisions, pressed = int(state.collisions), int(state.pressed)
+            monitor_stops = int(state.monitor_stops or 0)
             if state.events is None or events is None:
                 events = None  # a bridge without them: the counters at the last poll
             else:
@@ -236,7 +238,8 @@ def _run_trial(client, spec, goal_rgb, max_steps, in_goal, poll_s, stall_s, reco
     order = sorted(reports)
     return TrialResult(spec, success, steps, collisions, len(reports),
                        time.monotonic() - t0, path, [reports[k] for k in order],
-                       [terms[k] for k in order], "" if success else reason, pressed)
+                       [terms[k] for k in order], "" if success else reason, pressed,
+                       monitor_stops)
 
 
 STALLED = "no progress for"  # the reason a trial whose services stopped answering ends with

@@ -33,10 +33,14 @@ from aifnav.sim.layout import (
 )
 
 ROBOT_RADIUS = presets.ROBOT_RADIUS  # m, TurtleBot 4 footprint (one number: presets)
-# The footprint cylinder spans z ∈ [0.02, 0.78]: taller than desk and table tops, so the contact
-# query is a footprint-vs-everything test (the robot never drives under a desk in this twin).
-ROBOT_HALF_HEIGHT = 0.38
-ROBOT_Z = 0.40
+# The footprint cylinder spans z ∈ [0.02, 0.36]: the TurtleBot 4 is 351.5 mm tall (Clearpath's
+# spec) with the camera on its top plate. It was 0.78 m tall, so that desk and table tops
+# counted as walls; but then nearly every contact the methods made in the twin was with
+# something a real TurtleBot 4 passes under: dining-chair and stool seats (0.41 m up), the
+# table top (0.71 m), desk-chair backrests (issue 22, results/nav/range). What it meets now
+# is what the paper's robot met: legs, chair bases, panels, walls.
+ROBOT_HALF_HEIGHT = 0.17
+ROBOT_Z = 0.19
 CONTACT_MARGIN = 0.02  # m, "touching" band used for collision-onset hysteresis
 CAMERA_HEIGHT = 0.35  # m, top plate
 CAMERA_FORWARD = 0.08  # m, ahead of the robot centre

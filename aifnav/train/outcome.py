@@ -36,7 +36,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy.stats import rankdata
 from tqdm import tqdm
 
 from aifnav.data.dataset import Dataset
@@ -152,6 +151,8 @@ def auc(score: np.ndarray, label: np.ndarray) -> float:
     n1, n0 = int(pos.sum()), int((~pos).sum())
     if n1 == 0 or n0 == 0:
         return float("nan")
+    from scipy.stats import rankdata  # here: importing scipy.stats costs ~2.7 s
+
     r = rankdata(score)
     return float((r[pos].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
 

@@ -12,7 +12,10 @@ the same channels:
   the robot's pose and its path this episode, in ``odom``;
 - ``/plan/scene`` (``foxglove.SceneUpdate``): the candidates and the chosen plan as lines in
   ``base_link``;
-- ``/plan/efe`` (JSON, schema ``aifnav.PlanEfe``): EFE terms, G and precision per decision.
+- ``/plan/efe`` (JSON, schema ``aifnav.PlanEfe``): EFE terms, G and precision per decision;
+- ``/scan`` (``foxglove.LaserScan``) and ``/monitor/zones`` (``foxglove.SceneUpdate``): the
+  LiDAR scan of every observation that has one, in ``base_link``, and the bridge's collision
+  monitor zones round the footprint in the colour of that step's verdict (``aifnav.view.scan``).
 
 Candidates are velocity sequences (n, 2 + T_F, 2) of which the last T_F are the future; each is
 integrated with the unicycle model (``aifnav.sim.robot.unicycle_substeps``, exact arcs) from the
@@ -36,6 +39,7 @@ import numpy as np
 from foxglove.channels import (
     CompressedImageChannel,
     FrameTransformsChannel,
+    LaserScanChannel,
     PoseInFrameChannel,
     PosesInFrameChannel,
     SceneUpdateChannel,
@@ -61,6 +65,7 @@ from foxglove.messages import (
 
 from aifnav import presets, protocol
 from aifnav.sim.robot import unicycle_substeps
+from aifnav.view.scan import MonitorZones, laser_scan, monitor_zones
 
 FIXED_FRAME = "odom"
 ROBOT_FRAME = "base_link"
@@ -74,6 +79,8 @@ TOPICS = {
     "path": "/robot/path",
     "plan": "/plan/scene",
     "efe": "/plan/efe",
+    "scan": "/scan",
+    "zones": "/monitor/zones",
 }
 
 EFE_SCHEMA = {
@@ -92,6 +99,8 @@ EFE_SCHEMA = {
         "extrinsic": {"type": "array", "items": {"type": "number"}},
         "policy_kind": {"type": "string"}, "world_model": {"type": "string"},
         "timings_ms": {"type": "object", "additionalProperties": {"type": "number"}},
+        "monitor": {"type": "string", "description": "the bridge's collision monitor verdict "
+                    "on the observation decided on ('' none), e.g. why it cut the last plan"},
     },
     "required": ["episode", "n", "step", "chosen", "precision", "G_chosen", "epistemic_chosen",
                  "extrinsic_chosen", "G"],
@@ -158,7 +167,8 @@ def efe_row(report: protocol.PlanReport) -> dict:
             "G_min": float(G.min()), "G_max": float(G.max()), "G": G.tolist(),
             "epistemic": epi.tolist(), "extrinsic": ext.tolist(),
             "policy_kind": report.policy_kind, "world_model": report.world_model,
-            "timings_ms": {k: float(v) for k, v in report.timings_ms.items()}}
+            "timings_ms": {k: float(v) for k, v in report.timings_ms.items()},
+            "monitor": report.monitor}
 
 
 class View:
@@ -166,9 +176,11 @@ class View:
     :meth:`on_report` from any thread. Sinks: :meth:`record` (MCAP) or the SDK's server."""
 
     def __init__(self, context: foxglove.Context | None = None, dt: float = presets.DT,
-                 path_len: int = 5000, path_every: int = 5, remember_steps: int = 256) -> None:
+                 path_len: int = 5000, path_every: int = 5, remember_steps: int = 256,
+                 zones: MonitorZones | None = None) -> None:
         """``path_every``: the whole path goes out every this many observations (and at an
-        episode's first), so a 1000-step MCAP stays linear in size, not quadratic."""
+        episode's first), so a 1000-step MCAP stays linear in size, not quadratic. ``zones``:
+        the collision monitor's, as the bridge runs it (default: the bridge's defaults)."""
         self.context = context if context is not None else foxglove.Context()
         self.dt = dt
         ctx = self.context
@@ -181,6 +193,9 @@ class View:
         self.efe = foxglove.Channel(TOPICS["efe"], schema=foxglove.Schema(
             name=EFE_SCHEMA["title"], encoding="jsonschema",
             data=json.dumps(EFE_SCHEMA).encode()), message_encoding="json", context=ctx)
+        self.scan = LaserScanChannel(TOPICS["scan"], context=ctx)
+        self.zones = SceneUpdateChannel(TOPICS["zones"], context=ctx)
+        self._zones = zones or MonitorZones()
         self._lock = threading.Lock()
         self._episode: int | None = None
         self._path: list[tuple[float, float, float]] = []
@@ -209,7 +224,8 @@ class View:
     # ------------------------------------------------------------------ inputs
 
     def on_obs(self, obs: protocol.Observation) -> None:
-        """Camera, ``odom`` → ``base_link``, pose and path of one observation."""
+        """Camera, ``odom`` → ``base_link``, pose and path of one observation; its scan when it
+        has one, and the monitor's zones when it has a scan or a verdict."""
         x, y, yaw = obs.odom.x, obs.odom.y, obs.odom.yaw
         t, ns = stamp_of(obs.stamp), _ns(obs.stamp)
         with self._lock:
@@ -239,6 +255,15 @@ class View:
                 self.counts["path"] += 1
             for k in ("camera", "tf", "pose"):
                 self.counts[k] += 1
+            if obs.scan is not None:
+                self.scan.log(laser_scan(obs.scan, t, ROBOT_FRAME), log_time=ns)
+                self.counts["scan"] += 1
+            # a step with neither comes from a bridge with no LiDAR, hence no monitor: rings
+            # there would claim a check that never ran ("stop: no scan" has a verdict, is drawn)
+            if obs.scan is not None or obs.monitor:
+                self.zones.log(monitor_zones(obs.monitor, t, ROBOT_FRAME, self._zones),
+                               log_time=ns)
+                self.counts["zones"] += 1
 
     def on_goal(self, goal: protocol.Goal) -> None:
         with self._lock:
@@ -269,7 +294,8 @@ class View:
         if report.plan is not None:  # the executed head, thick
             chosen.append(_line(rollout(report.plan.actions, dt), _CHOSEN, 0.05, 0.04))
         text = (f"n={report.n} G={G[report.chosen]:.3f} precision={report.precision:.3f} "
-                f"({report.policy_kind}/{report.world_model})")
+                f"({report.policy_kind}/{report.world_model})"
+                + (f"\nmonitor: {report.monitor}" if report.monitor else ""))
         update = SceneUpdate(entities=[
             SceneEntity(timestamp=t, frame_id=ROBOT_FRAME, id="candidates", lines=lines,
                         metadata=[]),

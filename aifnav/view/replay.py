@@ -3,8 +3,8 @@
 :func:`read_mcap` decodes every message with the schema the file itself carries (protobuf from
 its ``FileDescriptorSet``, JSON for JSON channels), so it checks a recording the way the
 Foxglove app reads it. :func:`render` draws what the app's panels would show: the camera and goal
-images, the path with the candidates and the chosen plan of a decision placed at the robot's
-pose then, and the EFE terms and precision over the decisions.
+images, the path with the candidates and the chosen plan of a decision (and the LiDAR scan then)
+placed at the robot's pose then, and the EFE terms and precision over the decisions.
 """
 
 from __future__ import annotations
@@ -99,6 +99,16 @@ def _seconds(t) -> float:
     return t.seconds + t.nanos * 1e-9  # google.protobuf.Timestamp
 
 
+def scan_xy(scan) -> np.ndarray:
+    """(K, 2) a recorded ``foxglove.LaserScan``'s finite returns in its frame (its ``pose`` is a
+    translation: :func:`aifnav.view.scan.laser_scan`), m."""
+    r = np.asarray(scan.ranges, np.float64)
+    a = np.linspace(scan.start_angle, scan.end_angle, len(r))
+    ok = np.isfinite(r)
+    o = scan.pose.position
+    return np.stack([o.x + r[ok] * np.cos(a[ok]), o.y + r[ok] * np.sin(a[ok])], axis=1)
+
+
 def render(path: str | Path, out: str | Path, decision: int = -1) -> Path:
     """One PNG of a recorded view: camera at ``decision`` (index into the decisions, -1: last),
     goal, top-down path with that decision's candidates, and the EFE series."""
@@ -143,6 +153,11 @@ def render(path: str | Path, out: str | Path, decision: int = -1) -> Path:
                 col = (line.color.r, line.color.g, line.color.b, max(line.color.a, 0.3))
                 top.plot(w[:, 0], w[:, 1], "-", color=col, lw=1 + 60 * line.thickness)
         top.arrow(x0, y0, 0.25 * c, 0.25 * s, width=0.03, color="k")
+        scans = rec.get(TOPICS["scan"], [])
+        if scans:  # the scan of the step decided on, where the robot stood then
+            p = scan_xy(min(scans, key=lambda r: abs(_seconds(r.message.timestamp) - when)).message)
+            top.plot(x0 + c * p[:, 0] - s * p[:, 1], y0 + s * p[:, 0] + c * p[:, 1], ".",
+                     color="tab:red", ms=2, label=TOPICS["scan"])
     top.set_aspect("equal")
     top.grid(alpha=0.3)
     top.set_xlabel("odom x (m)")

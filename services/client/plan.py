@@ -43,6 +43,8 @@ def report_text(r: protocol.PlanReport) -> str:
              f"precision {r.precision:.3f}",
              f"method {r.method or '-'}  policy {r.policy_kind or '-'}  world model "
              f"{r.world_model or '-'}"]
+    if r.monitor:  # the bridge's collision monitor changed a command: why a plan was cut
+        lines.append(f"monitor {r.monitor}")
     for service, other in r.method_mismatch.items():
         lines.append(f"WARNING: the {service} runs method {other}, not {r.method}")
     if r.G is not None:

@@ -6,9 +6,14 @@ footprint, for ``horizon_s`` (one model step) plus the scan's age (the robot has
 command since the scan was taken):
 
 - **stop zone**: the round footprint (``ROBOT_RADIUS``) grown by ``stop_margin``. A command whose
-  projected motion would bring ``min_points`` scan points into it, closer than they are now, has
-  its translation cut to zero; its rotation is kept, since a round footprint turning about its
-  centre sweeps nothing new (the rotation is checked all the same, for any footprint to come).
+  projected motion would bring ``min_points`` scan points into it, closer than they are now and
+  closer than the nearest point is now (by ``tolerance``), has its translation cut to zero; a
+  robot already in the zone may so drive along a wall or away from it, but not nearer to
+  anything (Nav2's approach check, judged per point, would hold a robot 5 cm beside a wall
+  there: every point ahead along the wall comes nearer, and the method's plans, all cut at their
+  first step, never got it out in the twin). Nearer than ``hard_margin`` nothing may come.
+  The rotation is kept, since a round footprint turning about its centre sweeps nothing new
+  (the rotation is checked all the same, for any footprint to come).
   The bridge then drops the rest of the plan (in lockstep: the plan step is cut there).
 - **slow-down zone**: the footprint grown by ``slow_margin``: the command (v and w together, so
   the arc the plan drew is kept, as Nav2 scales the whole twist) is scaled by ``slow_ratio``.
@@ -51,6 +56,8 @@ class MonitorConfig:
     min_points: int = 2  # points in a zone that count (one stray return stops nothing)
     max_age_s: float = 0.5  # s: an older scan is not trusted (a 5.5 Hz scan is ≤ 0.18 s old)
     self_margin: float = 0.03  # m inside the footprint: the robot's own parts
+    tolerance: float = 0.005  # m a stop-zone approach must undercut the nearest point by (noise)
+    hard_margin: float = 0.02  # m beyond the footprint nothing may come nearer within
 
 
 @dataclass(frozen=True)
@@ -103,6 +110,12 @@ class CollisionMonitor:
         least = d - self.cfg.radius
         return np.where(least < now - 1e-4, least, np.inf)
 
+    def _into_stop(self, least: np.ndarray, nearest: float) -> np.ndarray:
+        """(K,) which approaches count in the stop zone: into the hard margin, or into the zone
+        and nearer than the nearest point is now."""
+        c = self.cfg
+        return (least < c.hard_margin) | ((least < c.stop_margin) & (least < nearest - c.tolerance))
+
     def check(self, cmd: tuple[float, float], scan: Scan | None, age: float = 0.0) -> Verdict:
         """The verdict on ``cmd`` (v m/s, w rad/s) given the latest ``scan`` taken ``age`` s ago
         (None: no scan yet)."""
@@ -118,12 +131,13 @@ class CollisionMonitor:
         keep = now >= -c.self_margin
         pts, now = pts[keep], now[keep]
         t = c.horizon_s + max(0.0, age)
+        nearest = float(now.min()) if len(now) else np.inf
         least = self._approach(pts, now, (v, w), t)
-        into_stop = least < c.stop_margin
+        into_stop = self._into_stop(least, nearest)
         if into_stop.sum() >= c.min_points:
             i = int(np.argmin(np.where(into_stop, now, np.inf)))
-            turn = w if (self._approach(pts, now, (0.0, w), t) < c.stop_margin).sum() \
-                < c.min_points else 0.0
+            turning = self._into_stop(self._approach(pts, now, (0.0, w), t), nearest)
+            turn = w if turning.sum() < c.min_points else 0.0
             return Verdict((0.0, turn), STOP,
                            f"stop: obstacle {now[i]:.2f} m {_where(pts[i])}")
         into_slow = least < c.slow_margin

@@ -9,7 +9,6 @@ keys of the chosen ROS transport (the type names it reports go into rmw_zenoh's 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -96,15 +95,7 @@ class Ros2Backend:
     def on_scan(self, payload: bytes) -> None:
         """The latest scan, turned into the base frame; a bad one leaves the last one as it
         was (its age then tells the monitor how far to trust it)."""
-        d = ros_msgs.decode_scan(payload, distro=self.distro)
-        x, y, yaw = self.scan_mount
-        angle = math.remainder(d["angle_min"] + yaw, 2 * math.pi)
-        try:
-            scan = protocol.Scan(angle_min=angle, angle_increment=d["angle_increment"],
-                                 range_min=d["range_min"], range_max=d["range_max"],
-                                 ranges=d["ranges"], origin=(x, y), stamp=d["stamp"])
-        except ValueError as exc:  # pydantic's ValidationError is one
-            raise protocol.ProtocolError(f"{ros_msgs.LASER_SCAN}: {exc}") from exc
+        scan = ros_msgs.decode_scan_in_base(payload, self.scan_mount, self.distro)
         with self._lock:
             self._scan, self._scan_at = scan, time.monotonic()
 

@@ -310,6 +310,9 @@ class Selector:
 
     def _set_report(self, **fields) -> None:
         with self.lock:
+            # the bridge's monitor verdict on the latest observation, unless the caller names
+            # the observation the report is about (a decision: the one it began from)
+            fields.setdefault("monitor", self.obs[-1].monitor if self.obs else "")
             self.report = self._report(episode=self.episode, n=self.n, stamp=time.time(),
                                        **fields)
 
@@ -507,7 +510,7 @@ class Selector:
             candidates=proposal.candidates, epistemic=terms.epistemic, extrinsic=terms.extrinsic,
             bump=terms.bump if self.efe.bump_term else None, range=d.terms.range,
             G=np.asarray(G, np.float32), chosen=chosen, policy_kind=proposal.policy_kind,
-            world_model=terms.world_model,
+            world_model=terms.world_model, monitor=cur.monitor,
             method_mismatch={k: r.method for k, r in replies.items()
                              if r.method and r.method != self.label},
             timings_ms={"propose": (t1 - t0) * 1e3, "efe": (t2 - t1) * 1e3,

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.stats import rankdata
 from torch import nn
 
 from aifnav.models.worldmodel.config import FeatureConfig
@@ -72,4 +71,7 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if np.ptp(a) < 1e-12 or np.ptp(b) < 1e-12:
         return float("nan")
+    from scipy.stats import rankdata  # here: importing scipy.stats costs ~2.7 s, and every
+    # service process imports this module
+
     return float(np.corrcoef(rankdata(a), rankdata(b))[0, 1])
