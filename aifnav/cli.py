@@ -45,6 +45,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
                           "outcome models on held-out candidates (collect outcomes data)"),
     ("eval", "collisions"): ("aifnav.eval.collisions",
                              "where a navigation run's collisions come from (sim)"),
+    ("eval", "contacts"): ("aifnav.eval.contacts",
+                           "what a navigation run's robot touched, part by part and how high"),
     ("eval", "preference"): ("aifnav.eval.preference",
                              "does a goal preference measure progress (sim data)"),
     ("eval", "policy"): ("aifnav.eval.policy", "Fig. 6: candidate trajectories and diversity"),

@@ -39,8 +39,8 @@ ROBOT_RADIUS = presets.ROBOT_RADIUS  # m, TurtleBot 4 footprint (one number: pre
 # something a real TurtleBot 4 passes under: dining-chair and stool seats (0.41 m up), the
 # table top (0.71 m), desk-chair backrests (issue 22, results/nav/range). What it meets now
 # is what the paper's robot met: legs, chair bases, panels, walls.
-ROBOT_HALF_HEIGHT = 0.17
-ROBOT_Z = 0.19
+ROBOT_BOTTOM = 0.02  # m, the footprint's underside (the floor is not an obstacle)
+ROBOT_TOP = 0.36
 CONTACT_MARGIN = 0.02  # m, "touching" band used for collision-onset hysteresis
 CAMERA_HEIGHT = 0.35  # m, top plate
 CAMERA_FORWARD = 0.08  # m, ahead of the robot centre
@@ -270,13 +270,14 @@ def _lights(world: ET.Element) -> None:
                   specular="0 0 0")
 
 
-def _robot(world: ET.Element) -> None:
+def _robot(world: ET.Element, top: float = ROBOT_TOP) -> None:
+    half = (top - ROBOT_BOTTOM) / 2
     body = ET.SubElement(world, "body", name="robot", pos="0 0 0")
     ET.SubElement(body, "joint", name="robot_x", type="slide", axis="1 0 0")
     ET.SubElement(body, "joint", name="robot_y", type="slide", axis="0 1 0")
     ET.SubElement(body, "joint", name="robot_yaw", type="hinge", axis="0 0 1")
     ET.SubElement(body, "geom", name="robot_footprint", type="cylinder",
-                  size=_f(ROBOT_RADIUS, ROBOT_HALF_HEIGHT), pos=_f(0, 0, ROBOT_Z),
+                  size=_f(ROBOT_RADIUS, half), pos=_f(0, 0, ROBOT_BOTTOM + half),
                   contype="1", conaffinity="0", margin=_f(CONTACT_MARGIN), group="3",
                   rgba="0.15 0.15 0.15 1")
     t = math.radians(CAMERA_TILT)
@@ -286,8 +287,9 @@ def _robot(world: ET.Element) -> None:
                   xyaxes=_f(0, -1, 0, math.sin(t), 0, math.cos(t)), fovy=_f(CAMERA_FOVY))
 
 
-def build_xml(items: list[Item]) -> str:
-    """The MJCF text of the room with ``items`` and the robot."""
+def build_xml(items: list[Item], robot_top: float = ROBOT_TOP) -> str:
+    """The MJCF text of the room with ``items`` and the robot (its footprint cylinder up to
+    ``robot_top`` m: another height only to ask what a taller body would touch)."""
     root = ET.Element("mujoco", model="aifnav_room")
     ET.SubElement(root, "compiler", angle="radian")
     option = ET.SubElement(root, "option", timestep="0.01")
@@ -320,12 +322,12 @@ def build_xml(items: list[Item]) -> str:
                      "rgba": _f(*p.rgb, 1), "contype": "0",
                      "conaffinity": "1" if p.collide else "0", "group": "0" if p.collide else "1"}
             ET.SubElement(world, "geom", attrs)
-    _robot(world)
+    _robot(world, robot_top)
     return ET.tostring(root, encoding="unicode")
 
 
-def build_model(items: list[Item]):
+def build_model(items: list[Item], robot_top: float = ROBOT_TOP):
     """Compiled ``mujoco.MjModel`` for ``items`` (MuJoCo imported here, not at module import)."""
     import mujoco
 
-    return mujoco.MjModel.from_xml_string(build_xml(items))
+    return mujoco.MjModel.from_xml_string(build_xml(items, robot_top))
