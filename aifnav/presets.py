@@ -29,6 +29,11 @@ MAX_LINEAR = 0.3  # m/s
 MAX_ANGULAR = 1.0  # rad/s
 MIN_LINEAR = -0.1  # m/s (short reversals out of contact)
 ROBOT_RADIUS = 0.17  # m, the TurtleBot 4's round footprint (its Create 3 base: 0.339 m across)
+# The bridge's collision monitor zones beyond the footprint (services/robot_bridge/monitor.py;
+# the view draws the same rings): the stop zone clears the 2 cm touching band and the scan's
+# noise; the slow-down zone is 2.5 steps at the top speed of 0.3 m/s.
+MONITOR_STOP_MARGIN = 0.05  # m
+MONITOR_SLOW_MARGIN = 0.15  # m
 
 # The robot-side dead-man (DESIGN §4: zero velocity within 0.5 s whatever failed). The selector
 # vouches for its plans with a heartbeat every HEARTBEAT_S; the bridge plays a plan only while the

@@ -51,6 +51,19 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_listening(port: int, timeout: float = 60.0, check=lambda: None) -> None:
+    """Block until something accepts TCP connections on 127.0.0.1:``port`` (``check`` raises if
+    what should listen has died); TimeoutError after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        check()
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise TimeoutError(f"nothing listening on 127.0.0.1:{port} after {timeout:.0f} s")
+
+
 class Stack:
     """Router + bridge + policy + world model + selector, each a child process."""
 
@@ -104,14 +117,7 @@ class Stack:
 
     def wait_router(self, timeout: float = 60.0) -> None:
         """Block until the router accepts TCP connections (its process imports zenoh first)."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            self.check()
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", self.port)) == 0:
-                    return
-            time.sleep(0.1)
-        raise TimeoutError(f"router on {self.endpoint} not listening after {timeout:.0f} s")
+        wait_listening(self.port, timeout, self.check)
 
     def start(self) -> Stack:
         self.start_one("router")

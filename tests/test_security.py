@@ -19,6 +19,7 @@ import zenoh
 from conftest import free_port
 
 from aifnav import certs, protocol, transport
+from aifnav.stack import wait_listening
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 
@@ -240,8 +241,7 @@ def test_router_cli_honours_its_config_and_refuses_missing_certificates(tmp_path
     proc = subprocess.Popen([sys.executable, "-m", "aifnav.cli", "router", "--config", str(good)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        time.sleep(2.0)
-        assert proc.poll() is None
+        wait_listening(port, 60.0, lambda: proc.poll() is None or pytest.fail("router exited"))
         sel = zenoh.open(_conf(DEPLOY / "tls-selector.json5", pki / "ours", "aifnav-selector",
                                f"tls/localhost:{port}"))
         sel.close()

@@ -4,9 +4,11 @@ import sys
 import threading
 import time
 
+import pytest
 import zenoh
 
 from aifnav import protocol, transport
+from aifnav.stack import wait_listening
 
 
 def _args(*argv):
@@ -63,7 +65,9 @@ def test_python_router_relays_between_clients(endpoint):
     proc = subprocess.Popen([sys.executable, "-m", "aifnav.cli", "router", "--listen", endpoint,
                              "--no-multicast-scouting"])
     try:
-        time.sleep(1.5)
+        # a loaded machine imports the router's zenoh slowly: wait for it, not a fixed time
+        wait_listening(int(endpoint.rsplit(":", 1)[1]), 60.0,
+                       lambda: proc.poll() is None or pytest.fail("router exited"))
         got = threading.Event()
         c1 = zenoh.open(transport.local_config(connect=endpoint, mode="client"))
         c2 = zenoh.open(transport.local_config(connect=endpoint, mode="client"))

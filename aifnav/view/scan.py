@@ -49,13 +49,11 @@ _RING_POINTS = 48  # 7.5° apart: a 0.32 m ring is off a true circle by < 0.7 mm
 
 @dataclass(frozen=True)
 class MonitorZones:
-    """The monitor's zones, m. The defaults are the bridge's ``MonitorConfig`` defaults, which
-    the view may not import (no module under ``aifnav/`` imports a service);
-    ``tests/test_view_scan.py`` checks that they agree."""
+    """The monitor's zones, m: by default the bridge's (both read them from ``presets``)."""
 
     radius: float = presets.ROBOT_RADIUS  # the round footprint
-    stop_margin: float = 0.05  # beyond the footprint: the stop zone
-    slow_margin: float = 0.15  # beyond the footprint: the slow-down zone
+    stop_margin: float = presets.MONITOR_STOP_MARGIN  # beyond the footprint: the stop zone
+    slow_margin: float = presets.MONITOR_SLOW_MARGIN  # beyond the footprint: the slow-down zone
 
     def __post_init__(self) -> None:
         if not 0 < self.radius:

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aifnav.presets import ROBOT_RADIUS
+from aifnav.presets import MONITOR_SLOW_MARGIN, MONITOR_STOP_MARGIN, ROBOT_RADIUS
 from aifnav.protocol import Scan
 
 PASS, SLOW, STOP = "pass", "slow", "stop"
@@ -48,8 +48,8 @@ PASS, SLOW, STOP = "pass", "slow", "stop"
 @dataclass(frozen=True)
 class MonitorConfig:
     radius: float = ROBOT_RADIUS  # m, the TurtleBot 4's round footprint
-    stop_margin: float = 0.05  # m beyond the footprint: clears the 2 cm touching band and noise
-    slow_margin: float = 0.15  # m beyond the footprint: 2.5 steps at the top speed of 0.3 m/s
+    stop_margin: float = MONITOR_STOP_MARGIN  # m beyond the footprint (presets: why)
+    slow_margin: float = MONITOR_SLOW_MARGIN  # m beyond the footprint
     slow_ratio: float = 0.5  # the command's scale in the slow-down zone
     horizon_s: float = 0.2  # s of motion projected: one model step (and 4 control ticks)
     substeps: int = 8  # poses along the horizon (≤ 1 cm apart at 0.3 m/s)
