@@ -8,8 +8,10 @@ the robot side, goal and episode from operators). Layout, as the deploy configs 
     DIR/ca.pem  DIR/ca.key           the CA (keep ca.key off the robots: it signs new hosts)
     DIR/<cn>/cert.pem  DIR/<cn>/key.pem
 
-ECDSA P-256 keys (what rustls, zenoh's TLS, verifies fastest), SHA-256, one year by default. This
-is development tooling: a production fleet uses its own PKI with the same CNs.
+ECDSA P-256 keys (what rustls, zenoh's TLS, verifies fastest), SHA-256, one year by default. Only
+the listeners' certificates (the router's, the robot's) may serve, and they name different hosts;
+every other one is a client certificate (:data:`USAGES`). This is development tooling: a
+production fleet uses its own PKI with the same CNs and usages.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 ROUTER = "aifnav-router"
+ROBOT = "turtlebot4"
 # CN → what it is; the ACL in deploy/tls-router.json5 names each of these (but the router's own)
 CERTS: dict[str, str] = {
     ROUTER: "the router (server certificate; clients check its name)",
@@ -36,9 +39,25 @@ CERTS: dict[str, str] = {
     "aifnav-worldmodel": "world model: reads obs, answers EFE",
     "aifnav-policy": "policy: answers propose (CEM asks EFE)",
     "aifnav-operator": "people and eval: goal, episode, plan reports, bridge state/reset",
-    "turtlebot4": "the robot's zenoh-bridge-ros2dds: camera, odom, hazards in; cmd_vel out",
+    "aifnav-viewer": "aifnav view: reads obs, goal, plans, plan reports, presence; writes nothing",
+    ROBOT: "the robot's zenoh-bridge-ros2dds: camera, odom, hazards in; cmd_vel out",
 }
-ROUTER_NAMES = ("aifnav-router", "aifnav-router.local", "localhost")
+# The names each listener proves to its clients. They share none: the robot's certificate (its
+# key lives on the robot) must not be valid for the router, or a robot could pose as the router
+# to every service. The router keeps localhost / 127.0.0.1 (a one-host stack and the tests);
+# the robot is reached by its own name, and its addresses come from --robot-host.
+ROUTER_NAMES = ("aifnav-router", "aifnav-router.local", "localhost", "127.0.0.1")
+ROBOT_NAMES = ("turtlebot4", "turtlebot4.local")
+SERVER_AUTH, CLIENT_AUTH = ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH
+# What each certificate may prove: only a listener is a TLS server, so a stolen service or
+# operator key cannot pose as the router. The robot's zenoh-bridge-ros2dds is both: its own router
+# for the bridge (tls-turtlebot4.json5), and a client of the aifnav router when the bridge runs
+# without --robot-config. Every other CN (and every --name) is a client only.
+USAGES = {ROUTER: (SERVER_AUTH,), ROBOT: (SERVER_AUTH, CLIENT_AUTH)}
+
+
+def usages_of(cn: str) -> tuple[x509.ObjectIdentifier, ...]:
+    return USAGES.get(cn, (CLIENT_AUTH,))
 
 
 def _name(cn: str) -> x509.Name:
@@ -73,26 +92,28 @@ def make_ca(out: Path, days: int = 365, cn: str = "aifnav dev CA"):
     return cert, key
 
 
-def make_cert(out: Path, ca_cert, ca_key, cn: str, days: int = 365,
-              hosts: tuple[str, ...] = ()) -> Path:
-    """``out/<cn>/{cert,key}.pem`` signed by the CA; ``hosts``: DNS names / IPs it serves as."""
+def _san(host: str) -> x509.GeneralName:
+    try:
+        return x509.IPAddress(ipaddress.ip_address(host))
+    except ValueError:
+        return x509.DNSName(host.lower())
+
+
+def make_cert(out: Path, ca_cert, ca_key, cn: str, days: int = 365, hosts: tuple[str, ...] = (),
+              usages: tuple[x509.ObjectIdentifier, ...] = (CLIENT_AUTH,)) -> Path:
+    """``out/<cn>/{cert,key}.pem`` signed by the CA; ``hosts``: DNS names / IPs it serves as;
+    ``usages``: its extended key usages (``SERVER_AUTH`` for a listener, ``CLIENT_AUTH`` for a
+    session that connects)."""
     key = ec.generate_private_key(ec.SECP256R1())
     now = datetime.datetime.now(datetime.timezone.utc)
-    sans: list[x509.GeneralName] = [x509.DNSName(cn)]
-    for h in hosts:
-        try:
-            sans.append(x509.IPAddress(ipaddress.ip_address(h)))
-        except ValueError:
-            sans.append(x509.DNSName(h))
+    sans = list(dict.fromkeys([x509.DNSName(cn), *map(_san, hosts)]))
     cert = (x509.CertificateBuilder().subject_name(_name(cn)).issuer_name(ca_cert.subject)
             .public_key(key.public_key()).serial_number(x509.random_serial_number())
             .not_valid_before(now - datetime.timedelta(minutes=5))
             .not_valid_after(now + datetime.timedelta(days=days))
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
             .add_extension(x509.SubjectAlternativeName(sans), critical=False)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                  ExtendedKeyUsageOID.CLIENT_AUTH]),
-                           critical=False)
+            .add_extension(x509.ExtendedKeyUsage(list(usages)), critical=False)
             .sign(ca_key, hashes.SHA256()))
     d = out / cn
     d.mkdir(parents=True, exist_ok=True)
@@ -101,20 +122,21 @@ def make_cert(out: Path, ca_cert, ca_key, cn: str, days: int = 365,
     return d
 
 
-ROBOT = "turtlebot4"
-ROBOT_NAMES = ("turtlebot4", "turtlebot4.local", "localhost")
-
-
 def make_all(out: Path, days: int = 365, router_hosts: tuple[str, ...] = (),
              names: tuple[str, ...] = (), robot_hosts: tuple[str, ...] = ()) -> list[str]:
     """The CA and a certificate for every CN of :data:`CERTS` (and ``names``). The router's and
-    the robot's (its zenoh-bridge-ros2dds listens for the bridge) also name their hosts."""
+    the robot's (its zenoh-bridge-ros2dds listens for the bridge) also name their hosts, which
+    must differ: ValueError names a host given to both, before anything is written."""
+    hosts = {ROUTER: (*ROUTER_NAMES, *router_hosts), ROBOT: (*ROBOT_NAMES, *robot_hosts)}
+    shared = {_san(h) for h in hosts[ROUTER]} & {_san(h) for h in hosts[ROBOT]}
+    if shared:
+        raise ValueError(f"router and robot hosts share {sorted(g.value for g in shared)!s}: "
+                         f"the robot's certificate would be valid for the router (give the "
+                         f"robot its own address, e.g. --robot-host 192.168.1.20)")
     ca_cert, ca_key = make_ca(out, days)
     made = []
     for cn in (*CERTS, *names):
-        hosts = {ROUTER: (*ROUTER_NAMES, "127.0.0.1", *router_hosts),
-                 ROBOT: (*ROBOT_NAMES, "127.0.0.1", *robot_hosts)}.get(cn, ())
-        make_cert(out, ca_cert, ca_key, cn, days, hosts)
+        make_cert(out, ca_cert, ca_key, cn, days, hosts.get(cn, ()), usages_of(cn))
         made.append(cn)
     return made
 
@@ -168,7 +190,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--router-host", action="append", default=[], metavar="NAME|IP",
                         help="another name or address clients reach the router by (repeatable)")
     parser.add_argument("--robot-host", action="append", default=[], metavar="NAME|IP",
-                        help="another name or address the bridge reaches the robot by")
+                        help="another name or address the bridge reaches the robot by "
+                             "(repeatable; none of the router's)")
     parser.add_argument("--name", action="append", default=[], metavar="CN",
                         help="an extra certificate (e.g. a second operator; add it to the ACL)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing CA")
@@ -179,27 +202,36 @@ def run(args: argparse.Namespace) -> int:
     if (out / "ca.pem").exists() and not args.force:
         raise SystemExit(f"{out / 'ca.pem'} exists: a new CA would invalidate every certificate "
                          f"it signed (--force to replace it)")
-    for cn in make_all(out, args.days, tuple(args.router_host), tuple(args.name),
-                       tuple(args.robot_host)):
-        print(f"{out / cn}/cert.pem  CN={cn}  {CERTS.get(cn, '(extra)')}")
+    try:
+        made = make_all(out, args.days, tuple(args.router_host), tuple(args.name),
+                        tuple(args.robot_host))
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    for cn in made:
+        uses = "+".join({SERVER_AUTH: "server", CLIENT_AUTH: "client"}[u] for u in usages_of(cn))
+        print(f"{out / cn}/cert.pem  CN={cn} ({uses})  {CERTS.get(cn, '(extra)')}")
     print(f"{out / 'ca.pem'}  the CA; keep {out / 'ca.key'} off the robots")
     return 0
 
 
 # ------------------------------------------------------------------ the router's ACL
 
-ROLES = ("bridge", "selector", "worldmodel", "policy", "operator", "robot")
+ROLES = ("bridge", "selector", "worldmodel", "policy", "operator", "viewer", "robot")
 ROLE_CN = {"bridge": "aifnav-bridge", "selector": "aifnav-selector",
            "worldmodel": "aifnav-worldmodel", "policy": "aifnav-policy",
-           "operator": "aifnav-operator", "robot": "turtlebot4"}
+           "operator": "aifnav-operator", "viewer": "aifnav-viewer", "robot": "turtlebot4"}
+# The viewer (aifnav view, services/view) reads what the view draws and nothing else: obs, goal,
+# plans, the goal and plan-report queryables (the report carries the EFE terms), presence. It
+# may not write goal, episode or plans, reset or teleport the bridge, nor ask the world model's
+# EFE or the policy's proposals (computations that cost the robot's planning time).
 
 _ROS_IN = ["oakd/**", "odom", "hazard_detection", "*/oakd/**", "*/odom", "*/hazard_detection"]
 # key group → (key expressions, writers, readers) for publications
 PUBLISH: dict[str, tuple[list[str], tuple[str, ...], tuple[str, ...]]] = {
-    "obs": (["aif/*/obs"], ("bridge",), ("selector", "worldmodel", "operator")),
-    "plan": (["aif/*/plan"], ("selector",), ("bridge", "operator")),
+    "obs": (["aif/*/obs"], ("bridge",), ("selector", "worldmodel", "operator", "viewer")),
+    "plan": (["aif/*/plan"], ("selector",), ("bridge", "operator", "viewer")),
     "heartbeat": (["aif/*/selector/heartbeat"], ("selector",), ("bridge",)),
-    "goal": (["aif/*/goal"], ("operator", "selector"), ("selector", "worldmodel")),
+    "goal": (["aif/*/goal"], ("operator", "selector"), ("selector", "worldmodel", "viewer")),
     "episode": (["aif/*/episode"], ("operator",), ("bridge", "selector", "worldmodel")),
     "cmd_vel": (["cmd_vel", "*/cmd_vel"], ("bridge",), ("robot",)),
     "robot_topics": (_ROS_IN, ("robot",), ("bridge",)),
@@ -207,13 +239,16 @@ PUBLISH: dict[str, tuple[list[str], tuple[str, ...], tuple[str, ...]]] = {
 # key group → (key expressions, who answers, who asks) for queries
 QUERY: dict[str, tuple[list[str], tuple[str, ...], tuple[str, ...]]] = {
     "goal_query": (["aif/*/goal"], ("selector", "worldmodel"),
-                   ("operator", "selector", "worldmodel")),
+                   ("operator", "viewer", "selector", "worldmodel")),
     "propose": (["aif/*/policy/propose"], ("policy",), ("selector",)),
     "efe": (["aif/*/worldmodel/efe"], ("worldmodel",), ("selector", "policy")),
-    "report": (["aif/*/selector/plan"], ("selector",), ("operator",)),
+    "report": (["aif/*/selector/plan"], ("selector",), ("operator", "viewer")),
     "bridge": (["aif/*/bridge/reset", "aif/*/bridge/state"], ("bridge",), ("operator",)),
 }
-SERVICES_WITH_TOKENS = ("bridge", "selector", "worldmodel", "policy")
+# role → the service name of its presence token (aif/<robot>/alive/<name>/<kind>); the view's
+# is watched by no service (protocol.Alive names the ones it watches), so it moves nothing
+TOKENS = {"bridge": "bridge", "selector": "selector", "worldmodel": "worldmodel",
+          "policy": "policy", "viewer": "view"}
 
 
 def _rule(rid: str, messages: list[str], flow: str, keys: list[str]) -> dict:
@@ -245,9 +280,9 @@ def acl_config() -> dict:
         grant(answerers, f"{g}-receive-queries", ["query"], "egress", keys)
         grant(askers, f"{g}-ask", ["query"], "ingress", keys)
         grant(askers, f"{g}-receive-replies", ["reply", "declare_queryable"], "egress", keys)
-    for s in SERVICES_WITH_TOKENS:  # a service may hold its own presence token only
-        grant((s,), f"alive-{s}", ["liveliness_token"], "ingress", [f"aif/*/alive/{s}/*"])
-    watchers = ("bridge", "selector", "worldmodel", "policy", "operator")
+    for r, s in TOKENS.items():  # a service may hold its own presence token only
+        grant((r,), f"alive-{s}", ["liveliness_token"], "ingress", [f"aif/*/alive/{s}/*"])
+    watchers = ("bridge", "selector", "worldmodel", "policy", "operator", "viewer")
     alive = ["aif/*/alive/**"]
     grant(watchers, "alive-watch-in", ["declare_liveliness_subscriber", "liveliness_query"],
           "ingress", alive)

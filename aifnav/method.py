@@ -87,9 +87,13 @@ class RangeSection(_Section):
 
     enabled: bool = Field(False, description="add the clearance term to G (needs a scan in "
                                              "the observations)")
-    keep: float = Field(0.10, gt=0.0, le=2.0, description="m of clearance the preference "
-                                                        "asks for")
-    softness: float = Field(0.05, gt=0.0, le=1.0, description="m over which the preference "
+    # the clearance the bridge's collision monitor enforces: a candidate pays for what the
+    # monitor would cut. Asking for more (0.10 m, falling off over 0.05 m: 0.3 nats a step at
+    # 0.15 m) kept the honest-height robot out of the passages beside the table: 0 of 4 trials
+    # to goal view 9 on main, against 3 of 4 camera-only (results/nav/range)
+    keep: float = Field(presets.MONITOR_STOP_MARGIN, gt=0.0, le=2.0,
+                        description="m of clearance the preference asks for")
+    softness: float = Field(0.02, gt=0.0, le=1.0, description="m over which the preference "
                                                             "falls off below keep")
     radius: float = Field(presets.ROBOT_RADIUS, gt=0.0, le=1.0,
                           description="m, the footprint's radius the clearance is kept from")

@@ -24,6 +24,47 @@ def test_deploy_configs_are_valid_zenoh_configs(path):
     assert conf.get_json("mode").strip('"') in ("peer", "client", "router")
 
 
+WILDCARDS = {"0.0.0.0", "::", "[::]", ""}
+
+
+def _listens(conf: zenoh.Config) -> list[str]:
+    """The endpoints a session of ``conf`` listens on: the file's, or zenoh's default for its
+    mode (a peer: tcp/[::]:0, every interface at a random port; a client: none)."""
+    eps = json.loads(conf.get_json("listen/endpoints"))
+    return eps.get(json.loads(conf.get_json("mode")), []) if isinstance(eps, dict) else eps
+
+
+def _host(endpoint: str) -> str:
+    """``tcp/0.0.0.0:7447#iface=eth0`` → ``0.0.0.0``."""
+    address = endpoint.split("/", 1)[1].split("#")[0].split("?")[0]
+    return address.rsplit(":", 1)[0]
+
+
+@pytest.mark.parametrize("path", sorted(DEPLOY.glob("*.json5")), ids=lambda p: p.name)
+def test_only_a_router_listens_on_every_interface_and_nothing_scouts(path):
+    """A host's session opens no stray listener (issue 23: the plain bridge, a peer, listened on
+    tcp/[::]:<random>), and no session learns addresses to connect around the router: multicast
+    scouting off everywhere, gossip off in every router and peer (a client neither gossips nor
+    connects to what it hears)."""
+    conf = zenoh.Config.from_file(str(path))
+    mode = json.loads(conf.get_json("mode"))
+    wild = [e for e in _listens(conf) if _host(e) in WILDCARDS]
+    assert not wild or mode == "router", (mode, wild)
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    if mode != "client":
+        assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
+
+
+def test_a_peer_without_listen_endpoints_would_be_caught():
+    """The check above reads zenoh's defaults, not only what the file spells out."""
+    peer = zenoh.Config()
+    peer.insert_json5("mode", '"peer"')
+    assert [_host(e) for e in _listens(peer)] == ["[::]"]
+    client = zenoh.Config()
+    client.insert_json5("mode", '"client"')
+    assert _listens(client) == []
+
+
 def _connects(path: Path) -> bool:
     return bool(json.loads(zenoh.Config.from_file(str(path)).get_json("connect/endpoints")))
 
@@ -33,9 +74,9 @@ CONNECTING = [p for p in sorted(DEPLOY.glob("*.json5")) if _connects(p)]
 
 def test_every_host_config_connects_somewhere():
     names = {p.name for p in CONNECTING}
-    assert {"bridge-host.json5", "gpu-host.json5", "tls-bridge.json5", "tls-bridge-robot.json5",
-            "tls-selector.json5", "tls-worldmodel.json5", "tls-policy.json5",
-            "tls-operator.json5"} <= names
+    assert {"bridge-host.json5", "bridge-robot.json5", "gpu-host.json5", "tls-bridge.json5",
+            "tls-bridge-robot.json5", "tls-selector.json5", "tls-worldmodel.json5",
+            "tls-policy.json5", "tls-operator.json5", "tls-viewer.json5"} <= names
 
 
 @pytest.mark.parametrize("path", CONNECTING, ids=lambda p: p.name)

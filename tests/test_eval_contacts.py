@@ -34,6 +34,7 @@ def test_a_seat_edge_is_overhead_and_a_leg_is_not(tmp_path):
     t = contacts.tally_run(_run(tmp_path, [away, rim, away, at_legs, at_legs]), 0.36, {})
     assert t.onsets == 2  # a pose held is one onset
     assert t.overhead == 1  # the rim alone; the legs reach the floor
-    assert any(p.startswith("black (0.41") for p in t.parts)
+    assert any(p.startswith("black (0.41") for p in t.high_parts)
+    assert any(p.startswith("black (0.00") for p in t.low_parts)  # a leg, to the floor
     md = contacts.table([tmp_path / "run"], 0.36)
-    assert "| 2 | 1 | 50 % |" in md
+    assert "| 2 | 1 | 1 (50 %) |" in md

@@ -1,8 +1,9 @@
 """mTLS and the default-deny ACL by certificate CN (deploy/tls-router.json5), with real sessions.
 
 The router runs the shipped config (only the certificate paths and the port replaced). Refused:
-no certificate, a certificate of another CA, a CN the ACL does not name, and a listed CN writing
-a key it may not write; the intended hosts all work.
+no certificate, a certificate of another CA, a CN the ACL does not name, a listed CN writing
+a key it may not write (the viewer: any key), and a certificate without the server usage, or
+without the router's names, in the router's place; the intended hosts all work.
 """
 
 from __future__ import annotations
@@ -17,17 +18,20 @@ from pathlib import Path
 import pytest
 import zenoh
 from conftest import free_port
+from cryptography import x509
+from cryptography.hazmat.primitives import serialization
 
 from aifnav import certs, protocol, transport
 from aifnav.stack import wait_listening
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
+ROBOT_IP = "127.0.0.2"  # the robot's own address (--robot-host): the router keeps 127.0.0.1
 
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory):
     root = tmp_path_factory.mktemp("tls")
-    certs.make_all(root / "ours", names=("intruder",))
+    certs.make_all(root / "ours", names=("intruder",), robot_hosts=(ROBOT_IP,))
     certs.make_all(root / "other")  # the same CNs from another CA
     return root
 
@@ -167,6 +171,10 @@ def test_intended_hosts_work(tls_net):
 
 @pytest.mark.parametrize("writer, key", [
     ("aifnav-policy", protocol.key_plan()),  # only the selector drives
+    ("aifnav-viewer", protocol.key_plan()),  # the viewer writes nothing
+    ("aifnav-viewer", protocol.key_goal()),
+    ("aifnav-viewer", protocol.key_episode()),
+    ("aifnav-viewer", protocol.ROS_CMD_VEL),
     ("aifnav-operator", protocol.ROS_CMD_VEL),  # only the bridge commands the robot
     ("aifnav-selector", protocol.ROS_CMD_VEL),
     ("aifnav-worldmodel", protocol.key_obs()),  # only the bridge observes
@@ -178,11 +186,12 @@ def test_intended_hosts_work(tls_net):
 def test_a_cn_writing_a_key_it_may_not_is_refused(tls_net, writer, key):
     client, _, _ = tls_net
     reader = client({protocol.key_plan(): "aifnav-bridge", protocol.ROS_CMD_VEL: "turtlebot4",
-                     protocol.key_obs(): "aifnav-selector",
-                     protocol.key_goal(): "aifnav-selector"}[key])
+                     protocol.key_obs(): "aifnav-selector", protocol.key_goal(): "aifnav-selector",
+                     protocol.key_episode(): "aifnav-bridge"}[key])
     # the same reader does get the key from its rightful writer (checked inside _refused)
     rightful = {protocol.key_plan(): "aifnav-selector", protocol.ROS_CMD_VEL: "aifnav-bridge",
-                protocol.key_obs(): "aifnav-bridge", protocol.key_goal(): "aifnav-operator"}[key]
+                protocol.key_obs(): "aifnav-bridge", protocol.key_goal(): "aifnav-operator",
+                protocol.key_episode(): "aifnav-operator"}[key]
     assert _refused(client(writer), client(rightful), reader, key)
 
 
@@ -200,6 +209,106 @@ def test_an_unlisted_cn_cannot_fake_presence_or_query(tls_net):
     time.sleep(0.4)
     assert not [r for r in intruder.get(protocol.key_bridge_reset(), timeout=1.0) if r.ok]
     q.undeclare()
+
+
+def _answers(session, key: str, timeout: float = 1.0) -> list[bytes]:
+    return [r.ok.payload.to_bytes() for r in session.get(key, timeout=timeout) if r.ok]
+
+
+def test_the_viewer_reads_what_the_view_draws_and_asks_nothing_that_acts(tls_net):
+    """What services/view asks for reaches the viewer; the queries that act (reset, which
+    teleports in sim) or compute for it (EFE, propose) do not, while the operator's or the
+    selector's same query, asked right after, is answered (so the refusal is no timing)."""
+    client, _, _ = tls_net
+    viewer, bridge, selector = (client("aifnav-viewer"), client("aifnav-bridge"),
+                                client("aifnav-selector"))
+    wm, policy, operator = (client("aifnav-worldmodel"), client("aifnav-policy"),
+                            client("aifnav-operator"))
+    assert _delivered(bridge, viewer, protocol.key_obs())
+    assert _delivered(selector, viewer, protocol.key_plan())
+    assert _delivered(operator, viewer, protocol.key_goal())
+    report = protocol.PlanReport(status="ok", n=3)
+    decls = [
+        selector.declare_queryable(protocol.key_selector_plan(),
+                                   lambda q: q.reply(q.key_expr, report.encode())),
+        bridge.declare_queryable(protocol.key_bridge_reset(), lambda q: q.reply(q.key_expr, b"r")),
+        bridge.declare_queryable(protocol.key_bridge_state(), lambda q: q.reply(q.key_expr, b"s")),
+        wm.declare_queryable(protocol.key_efe(), lambda q: q.reply(q.key_expr, b"efe")),
+        policy.declare_queryable(protocol.key_propose(), lambda q: q.reply(q.key_expr, b"p")),
+        transport.declare_alive(bridge, "tb4", "bridge", "sim"),
+    ]
+    try:
+        time.sleep(0.4)
+        got = transport.request(viewer, protocol.key_selector_plan(), protocol.Ask(),
+                                protocol.PlanReport, 2.0)
+        assert (got.status, got.n) == ("ok", 3)
+        for key, control in [(protocol.key_bridge_reset(), operator),
+                             (protocol.key_bridge_state(), operator),
+                             (protocol.key_efe(), selector), (protocol.key_propose(), selector)]:
+            assert _answers(viewer, key) == [], key
+            assert _answers(control, key, 2.0), key
+        seen = [str(r.ok.key_expr) for r in viewer.liveliness().get(protocol.key_alive_any(),
+                                                                    timeout=2.0) if r.ok]
+        assert "aif/tb4/alive/bridge/sim" in seen
+    finally:
+        for d in reversed(decls):
+            d.undeclare()
+
+
+def _ca(tls_dir: Path):
+    return (x509.load_pem_x509_certificate((tls_dir / "ca.pem").read_bytes()),
+            serialization.load_pem_private_key((tls_dir / "ca.key").read_bytes(), None))
+
+
+def _handshake(router_conf: zenoh.Config, client_conf: zenoh.Config) -> bool:
+    """Whether a client session opens against a router of ``router_conf``."""
+    router_conf.insert_json5("scouting/delay", "0")
+    with zenoh.open(router_conf):
+        try:
+            zenoh.open(client_conf).close()
+            return True
+        except zenoh.ZError:
+            return False
+
+
+@pytest.mark.parametrize("usage", ["client only", "server"])
+def test_a_service_certificate_cannot_serve_as_the_router(tmp_path, pki, usage):
+    """The selector's key, even in a certificate naming the router's localhost, is refused by a
+    client's handshake in the router's place: it lacks the server usage (the control, the same
+    certificate with it, connects)."""
+    ca_cert, ca_key = _ca(pki / "ours")
+    usages = {"client only": certs.usages_of("aifnav-selector"),
+              "server": (certs.SERVER_AUTH,)}[usage]
+    certs.make_cert(tmp_path, ca_cert, ca_key, "aifnav-selector", hosts=("localhost",),
+                    usages=usages)
+    port = free_port()
+    rogue = _conf(DEPLOY / "tls-router.json5", tmp_path, "aifnav-selector",
+                  f"tls/127.0.0.1:{port}", router=True)
+    rogue.insert_json5("transport/link/tls/root_ca_certificate",
+                       json.dumps(str(pki / "ours" / "ca.pem")))
+    bridge = _conf(DEPLOY / "tls-bridge.json5", pki / "ours", "aifnav-bridge",
+                   f"tls/localhost:{port}")
+    assert _handshake(rogue, bridge) is (usage == "server")
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="127.0.0.2 is a loopback address on Linux")
+def test_the_robot_certificate_is_valid_for_the_robot_not_for_the_router(pki):
+    """The robot's own router (tls-turtlebot4.json5) reached at its own address works for the
+    bridge (tls-bridge-robot.json5); put where the router is (127.0.0.1), a service connecting
+    to the router's name is refused: the robot cannot pose as the router."""
+    def robot(ip: str, port: int) -> zenoh.Config:
+        return _conf(DEPLOY / "tls-turtlebot4.json5", pki / "ours", certs.ROBOT,
+                     f"tls/{ip}:{port}", router=True)
+
+    port = free_port()
+    assert _handshake(robot(ROBOT_IP, port),
+                      _conf(DEPLOY / "tls-bridge-robot.json5", pki / "ours", "aifnav-bridge",
+                            f"tls/{ROBOT_IP}:{port}"))
+    for name in ("localhost", "127.0.0.1"):
+        port = free_port()
+        assert not _handshake(robot("127.0.0.1", port),
+                              _conf(DEPLOY / "tls-selector.json5", pki / "ours",
+                                    "aifnav-selector", f"tls/{name}:{port}")), name
 
 
 @pytest.mark.parametrize("case", ["no certificate", "wrong CA"])

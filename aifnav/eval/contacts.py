@@ -4,7 +4,8 @@ Each trial's path (``<run>/plots/path_<case>_<trial>.npy``: step, x, y, yaw of t
 is replayed in a MuJoCo room of its variant with a probe footprint as tall as the room, so that
 every part within the touching band shows, whatever the robot's height was when the run was
 made. A contact onset is a step where the probe touches something it did not touch the step
-before; each onset's parts are listed with their height span. Parts whose underside is above
+before (a part below the robot's top, or, while none is touched, one above it); each onset's
+parts are listed with their height span. Parts whose underside is above
 ``--robot-top`` (the TurtleBot 4's 0.36 m) are ones a real TurtleBot 4 drives under: on a twin
 whose robot was taller, contacts with them are the twin's, not the method's.
 
@@ -33,7 +34,8 @@ PROBE_TOP = 3.0  # m: the probe footprint reaches every part of the room
 class Tally:
     onsets: int = 0
     overhead: int = 0  # onsets with only parts above the robot's top
-    parts: collections.Counter = field(default_factory=collections.Counter)
+    low_parts: collections.Counter = field(default_factory=collections.Counter)
+    high_parts: collections.Counter = field(default_factory=collections.Counter)
 
 
 class Probe:
@@ -76,15 +78,21 @@ def tally_run(run: Path, robot_top: float, probes: dict[str, Probe]) -> Tally:
             continue
         probe = probes.get(spec["variant"]) or probes.setdefault(spec["variant"],
                                                                   Probe(spec["variant"]))
-        before: set[str] = set()
+        low_before = high_before = False
         for _, x, y, yaw in np.load(path):
             now = probe.touching((x, y, yaw))
-            if now and not before:
+            low = {n for n in now if probe.span[n][0] < robot_top}
+            # an onset of either kind: that kind of part touched after a step without it; an
+            # overhead one counts only while nothing below the top is touched
+            onset = (bool(low) and not low_before) or (bool(now) and not low
+                                                         and not high_before)
+            if onset:
                 t.onsets += 1
-                t.overhead += all(probe.span[n][0] >= robot_top for n in now)
-                t.parts.update(n.split("/")[0].rstrip("_0123456789") + _part_kind(probe, n)
-                               for n in now)
-            before = now
+                t.overhead += not low
+                (t.low_parts if low else t.high_parts).update(
+                    n.split("/")[0].rstrip("_0123456789") + _part_kind(probe, n)
+                    for n in (low or now))
+            low_before, high_before = bool(low), bool(now) and not low
     return t
 
 
@@ -95,13 +103,16 @@ def _part_kind(probe: Probe, name: str) -> str:
 
 def table(runs: list[Path], robot_top: float) -> str:
     probes: dict[str, Probe] = {}
-    rows = ["| run | contact onsets | only parts above the robot's top | share | the parts most "
-            "touched |", "|---|---|---|---|---|"]
+    rows = ["| run | contact onsets | with parts below the robot's top | only parts above it "
+            "(share) | the parts below most touched | the parts above most touched |",
+            "|---|---|---|---|---|---|"]
     for run in runs:
         t = tally_run(run, robot_top, probes)
         share = f"{100 * t.overhead / t.onsets:.0f} %" if t.onsets else "–"
-        top = ", ".join(f"{p} × {n}" for p, n in t.parts.most_common(4))
-        rows.append(f"| {run} | {t.onsets} | {t.overhead} | {share} | {top} |")
+        low = ", ".join(f"{p} × {n}" for p, n in t.low_parts.most_common(3)) or "–"
+        high = ", ".join(f"{p} × {n}" for p, n in t.high_parts.most_common(3)) or "–"
+        rows.append(f"| {run} | {t.onsets} | {t.onsets - t.overhead} | {t.overhead} ({share}) "
+                    f"| {low} | {high} |")
     return "\n".join([f"Parts touched (within {TOUCH * 100:.1f} cm of the footprint, at any "
                       f"height); 'above': the part's underside at or above {robot_top} m.", "",
                       *rows, ""])
