@@ -110,7 +110,7 @@ def write_configs(run: Path, tls: Path, router_ip: str) -> dict[str, Path]:
             if isinstance(v, str):
                 t[k] = v.replace("/etc/aifnav/tls", str(tls))
         if role == "robot-link":  # the bridge and the robot share the robot host here
-            conf["connect"]["endpoints"] = [f"tls/127.0.0.1:{ROBOT_PORT}"]
+            conf["connect"]["endpoints"] = [f"tls/{ROBOT_LINK_IP}:{ROBOT_PORT}"]
         elif role == "robot":
             conf["listen"]["endpoints"] = [f"tls/0.0.0.0:{ROBOT_PORT}"]
         elif role != "router":
@@ -119,6 +119,9 @@ def write_configs(run: Path, tls: Path, router_ip: str) -> dict[str, Path]:
         path.write_text(json.dumps(conf, indent=1))
         out[role] = path
     return out
+
+
+ROBOT_LINK_IP = "127.0.0.2"  # the robot's own address on lo; the router keeps 127.0.0.1
 
 
 class Suite:
@@ -130,7 +133,8 @@ class Suite:
         tls = run / "tls"
         from aifnav import certs
 
-        certs.make_all(tls, router_hosts=(IP["robot"],), robot_hosts=(IP["robot"],))
+        # the robot's certificate may not share a name with the router's (aifnav certs)
+        certs.make_all(tls, router_hosts=(IP["robot"],), robot_hosts=(ROBOT_LINK_IP,))
         self.confs = write_configs(run, tls, IP["robot"] if args.netns else "127.0.0.1")
 
     def argv(self, name: str) -> list[str]:

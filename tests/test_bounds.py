@@ -77,7 +77,7 @@ def bridged(zenoh_pair):
     """A lockstep sim bridge on one peer; ``start(kind, engine)`` a bound on the same peer."""
     a, b, ep = zenoh_pair
     backend = SimBackend(start=FREE)
-    bridge = Bridge(a, backend, BridgeConfig(backend="sim", lockstep=True)).start()
+    bridge = Bridge(a, backend, BridgeConfig(backend="sim", lockstep=True, monitor=False)).start()
     services = []
 
     def start(kind, engine=None):

@@ -35,7 +35,8 @@ def unicycle(pose, v, w, dt, steps):
 def sim_net(request, zenoh_pair):
     a, b, _ = zenoh_pair
     backend = SimBackend(start=FREE)
-    bridge = Bridge(a, backend, BridgeConfig(backend="sim", lockstep=request.param)).start()
+    bridge = Bridge(a, backend, BridgeConfig(backend="sim", lockstep=request.param,
+                                                monitor=False)).start()
     obs: list[protocol.Observation] = []
     lock = threading.Lock()
 
@@ -225,7 +226,7 @@ def test_silent_producer_stops_the_plan_and_lockstep_resumes_exactly(sim_net):
 def test_restarted_bridge_rejoins_the_episode_the_heartbeat_names(zenoh_pair):
     a, b, _ = zenoh_pair
     backend = SimBackend(start=FREE)
-    bridge = Bridge(a, backend, BridgeConfig(backend="sim", lockstep=True)).start()
+    bridge = Bridge(a, backend, BridgeConfig(backend="sim", lockstep=True, monitor=False)).start()
     got = []
     b.declare_subscriber(protocol.key_obs(), lambda s: got.append(
         protocol.decode(protocol.Observation, s.payload.to_bytes())))

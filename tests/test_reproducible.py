@@ -40,7 +40,7 @@ def stack():
     b = zenoh.open(transport.local_config(connect=ep))
     cfg = resolve("outcome")
     backend = SimBackend(start=(2.8, 1.2, 0.0))
-    bridge = Bridge(a, backend, BridgeConfig(backend="sim", lockstep=True)).start()
+    bridge = Bridge(a, backend, BridgeConfig(backend="sim", lockstep=True, monitor=False)).start()
     engine = load_engine(cfg, paths.MODELS, "cpu")
     wm = WorldModelService(a, engine, ["tb4"], engine.kind, method_label=cfg.label()).start()
     policy = policy_service.build_policy(cfg, paths.MODELS, a)

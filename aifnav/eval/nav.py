@@ -181,6 +181,7 @@ HEADER = ["| method | success % (all) | Exp | NoExp | collisions / trial | press
           "|---|---|---|---|---|---|---|---|---|"]
 
 METHOD_FILE = "method.json"  # the resolved method, beside trials.jsonl
+NO_MONITOR = "-nomonitor"  # the folder suffix of trials run with the collision monitor off
 
 
 def table_row(method: str, s: dict, label: str = "") -> str:
@@ -200,8 +201,8 @@ def method_label(folder: Path) -> str:
     return resolve(path).label() if path.exists() else ""
 
 
-def table_markdown(cfg: MethodConfig, setting: str, s: dict, monitor: bool = False) -> str:
-    name = cfg.name + (" + monitor" if monitor else "")
+def table_markdown(cfg: MethodConfig, setting: str, s: dict, monitor: bool = True) -> str:
+    name = cfg.name + ("" if monitor else " (no monitor)")
     return "\n".join([f"### {name} — {setting} setting ({s['trials']} trials, "
                       f"{s['retried']} retried)", "", *HEADER, table_row(name, s, cfg.label()), ""])
 
@@ -211,11 +212,12 @@ def tables_markdown(out: Path, setting: str) -> str:
     bounds (random, render, oracle), each over the trials it has."""
     order = [m for m in METHODS if m not in BOUNDS] + list(BOUNDS)
     rows = []
-    for method, monitor in itertools.product(order, ("", "-monitor")):
-        folder = out / f"{method}-{setting}{monitor}"
+    for method, suffix in itertools.product(order, ("", NO_MONITOR)):
+        folder = out / f"{method}-{setting}{suffix}"
         done = load_done(folder / "trials.jsonl")
         if done:
-            name = method + (" + monitor" if monitor else "")
+            monitored = all(r.get("monitor", False) for r in done.values())
+            name = method + ("" if monitored else " (no monitor)")
             rows.append(table_row(name, summarize(list(done.values())), method_label(folder)))
     return "\n".join([f"### {setting} setting: the methods, then the bounds (sim only; trials "
                       f"in parentheses)", "", *HEADER, *rows, ""])
@@ -255,9 +257,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--contact", default=DEFAULT_CONTACT, choices=CONTACT_MODELS,
                         help="--launch: the sim's contact model (aifnav.sim.room; reflex: the "
                              "Create 3's bump reflex and backup limit); written in every row")
-    parser.add_argument("--monitor", action="store_true",
-                        help="--launch: the bridge's collision monitor on, as on a real robot "
-                             "(off in the sim by default); the trials go to METHOD-SETTING-monitor")
+    parser.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=True,
+                        help="--launch: the bridge's collision monitor, on as on a real robot; "
+                             "--no-monitor (the camera-only methods): trials go to "
+                             "METHOD-SETTING-nomonitor")
     parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
     parser.add_argument("--record", default=None, metavar="DIR",
                         help="record every trial as DIR/case_<case>_<trial>.mcap (Foxglove)")
@@ -279,7 +282,8 @@ def services(args: argparse.Namespace, cfg: MethodConfig, log_dir: Path, launch:
         # evaluation needs no dead-man)
         lease = None if args.lease_ms == presets.ZENOH_LEASE_MS else args.lease_ms
         spec = StackSpec(method=cfg, robot=args.robot, seed=args.seed, models=Path(args.models),
-                         lease_ms=lease, contact=args.contact, monitor=args.monitor or None)
+                         lease_ms=lease, contact=args.contact,
+                         monitor=getattr(args, "monitor", None))
         stack = Stack(spec, log_dir).start()
         args.connect, args.mode, args.no_multicast_scouting = [stack.endpoint], "client", True
     session, client = open_client(args)
@@ -313,11 +317,16 @@ def method_of_folder(out: Path, cfg: MethodConfig) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = method_from_args(args)
-    out = Path(args.out) / f"{cfg.name}-{args.setting}{'-monitor' if args.monitor else ''}"
+    out = Path(args.out) / f"{cfg.name}-{args.setting}{'' if args.monitor else NO_MONITOR}"
     (out / "plots").mkdir(parents=True, exist_ok=True)
     method_of_folder(out, cfg)
     jsonl = out / "trials.jsonl"
     done = load_done(jsonl)
+    had = {bool(r.get("monitor", False)) for r in done.values()}  # rows before it: off
+    if had and had != {bool(args.monitor)}:
+        raise SystemExit(f"{out} holds trials with the collision monitor "
+                         f"{'on' if True in had else 'off'}: use --{'' if True in had else 'no-'}"
+                         f"monitor or another --out")
     specs = trial_specs(args.setting, args.trials, args.seed, cfg.policy.kind)
     todo = [s for s in specs if (s.case_id, s.trial) not in done]
     if args.limit is not None:

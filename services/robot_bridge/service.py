@@ -22,8 +22,9 @@ The collision monitor (``monitor.py``, issue 22) is the last line: every command
 control tick (ros2) or model step (sim), passes through it against the latest scan; a step that
 would bring the scan into the stop zone keeps only its rotation and drops the rest of its plan,
 and the next observation says why (``Observation.monitor``; ``BridgeState.monitor*``). It needs
-nothing upstream, so it works when every other service is gone. On by default for a real robot;
-off in the sim (``--monitor`` turns it on), whose lockstep trials stay those recorded before it.
+nothing upstream, so it works when every other service is gone. On by default wherever there
+is a scan: on a real robot and in the sim with its LiDAR, so the twin drives as the robot does
+(``--no-monitor``: off, for the camera-only methods and the trials recorded before it).
 
 The robot's own topics (cmd_vel out; camera, odometry, hazards, scan in) may travel on a second
 session straight to the robot's ``zenoh-bridge-ros2dds`` (``--robot-config``), so that the stop
@@ -86,8 +87,8 @@ class BridgeConfig(BaseModel):
     seed: int = 0
     contact: str = DEFAULT_CONTACT  # the room's contact model (aifnav.sim.room.CONTACT_MODELS)
     lidar: bool = True  # sim: every observation carries the simulated RPLIDAR's scan
-    # the collision monitor (monitor.py); None: on for a real robot (a streaming backend), off
-    # in the sim, where lockstep trials stay those recorded before it
+    # the collision monitor (monitor.py); None: on wherever there is a scan (a real robot, the
+    # sim with its LiDAR), as the twin must drive as the robot does
     monitor: bool | None = None
 
 
@@ -104,7 +105,8 @@ class Bridge:
         # lockstep: the bridge's clock stands still while no plan runs (sim evaluation)
         self.lockstep = isinstance(backend, SteppedBackend) and cfg.lockstep
         self.player = PlanPlayer(cfg.lease_s, lockstep=self.lockstep)
-        on = cfg.monitor if cfg.monitor is not None else isinstance(backend, StreamingBackend)
+        has_lidar = isinstance(backend, StreamingBackend) or getattr(backend, "lidar", False)
+        on = cfg.monitor if cfg.monitor is not None else bool(has_lidar)
         if on and isinstance(backend, SteppedBackend) and not getattr(backend, "lidar", True):
             raise ValueError("monitor needs the sim's lidar: got monitor=True with lidar off")
         self.monitor = CollisionMonitor() if on else None
@@ -519,8 +521,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lidar", action=argparse.BooleanOptionalAction, default=True,
                         help="sim: the simulated RPLIDAR A1M8's scan in every observation")
     parser.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=None,
-                        help="the collision monitor on the scan (default: on for ros2, off in "
-                             "the sim, whose lockstep trials stay those recorded before it)")
+                        help="the collision monitor on the scan (default: on wherever there is "
+                             "a scan: ros2, and the sim with its LiDAR)")
     parser.add_argument("--ros-transport", choices=ros_link.ROS_TRANSPORTS, default="ros2dds",
                         help="ros2: zenoh-bridge-ros2dds on the robot (ros2dds) or the robot's "
                              "nodes on rmw_zenoh_cpp (rmw_zenoh)")
