@@ -133,7 +133,8 @@ SECTIONS: dict[str, type[_Section]] = {
 # the sections each service reads (and takes overrides of); nothing else of the method
 SERVICE_SECTIONS: dict[str, tuple[str, ...]] = {
     "selector": ("efe", "sampling", "planning", "range"),
-    "worldmodel": ("world_model", "efe"),
+    # sampling: its decision's size is the world model's admission budget (issue 23)
+    "worldmodel": ("world_model", "efe", "sampling"),
     "bound": ("world_model",),
     "policy": ("policy", "efe", "sampling"),  # CEM scores its samples with the EFE
     "stack": tuple(SECTIONS),  # eval nav and the demo launch every service

@@ -37,9 +37,10 @@ MONITOR_SLOW_MARGIN = 0.15  # m
 
 # The robot-side dead-man (DESIGN §4: zero velocity within 0.5 s whatever failed). The selector
 # vouches for its plans with a heartbeat every HEARTBEAT_S; the bridge plays a plan only while the
-# last heartbeat is younger than PLAN_LEASE_S. Every Zenoh session advertises a link lease of
-# ZENOH_LEASE_MS (keep-alive every lease / ZENOH_KEEP_ALIVE), so a frozen (SIGSTOP) or unplugged
-# peer's liveliness tokens are dropped after ~0.3 s instead of zenoh's default 10 s.
+# last heartbeat is younger than PLAN_LEASE_S and names it (or the plan queued behind it). Every
+# Zenoh session advertises a link lease of ZENOH_LEASE_MS (keep-alive every lease /
+# ZENOH_KEEP_ALIVE), so a frozen (SIGSTOP) or unplugged peer's liveliness tokens are dropped after
+# ~0.3 s instead of zenoh's default 10 s.
 HEARTBEAT_S = 0.1
 PLAN_LEASE_S = 0.3
 ZENOH_LEASE_MS = 300
@@ -49,6 +50,13 @@ ZENOH_KEEP_ALIVE = 4
 # to 4 s) can leave a robot link that came back unused for up to 4 s, twice the 2 s in which plans
 # must resume (DESIGN §4); a try every 0.2 s against one router costs nothing.
 ZENOH_CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 200, "period_increase_factor": 2}
+# Whose episode it is (issue 23): the bridge's. The selector (and the world model) follow an
+# episode message, or EPISODE_CONFIRM observations of a new episode in a row (one stray message
+# never repeats itself; the bridge's stream does, every step). A bridge whose selector's heartbeat
+# names another episode for EPISODE_REANNOUNCE_S while its own stream stands still (lockstep)
+# sends its latest observation again, EPISODE_CONFIRM times, so the selector comes back.
+EPISODE_CONFIRM = 3
+EPISODE_REANNOUNCE_S = 1.0
 
 C = TypeVar("C", bound=BaseModel)
 

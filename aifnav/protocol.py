@@ -26,6 +26,8 @@ from pydantic import (
     model_validator,
 )
 
+from aifnav import presets
+
 SCHEMA_VERSION = 1
 DEFAULT_ROBOT = "tb4"
 
@@ -36,7 +38,10 @@ MAX_IMAGE_BYTES = 4 << 20  # one compressed image
 MAX_IMAGE_SIDE = 4096  # px, height or width
 MAX_IMAGE_PIXELS = 1920 * 1080  # checked from the declared shape and the PNG/JPEG header
 MAX_PLAN_STEPS = 256  # T_a = 32
-MAX_PLAN_S = 60.0  # one plan drives at most this long (steps × dt)
+# one plan drives at most this long (steps × dt): twice the method's plan (T_a × dt = 6.4 s),
+# which is also the longest a method may execute (planning.execute ≤ T_F = 2 T_a); a forged or
+# stray plan cannot drive for a minute (issue 23)
+MAX_PLAN_S = 2 * presets.T_A * presets.DT
 MAX_CANDIDATES = 256  # candidates in one EFE request (CEM: 50)
 MAX_PROPOSALS = 64  # candidates asked of the policy at once (8)
 MAX_T_F = 256  # future steps of a candidate (64)
@@ -406,7 +411,11 @@ def check_ranges(field: str, ranges: np.ndarray, range_min: float, range_max: fl
 
 
 class Observation(Message):
-    """``aif/<robot>/obs``: one camera frame per model step with what the robot did."""
+    """``aif/<robot>/obs``: one camera frame per model step with what the robot did.
+
+    Only the bridge sends them, and its episode is the one they carry: the selector and the world
+    model take a new ``episode`` from an episode message, or from ``presets.EPISODE_CONFIRM`` of
+    them in a row, never from one (``aifnav/episodes.py``)."""
 
     kind: ClassVar[str] = "obs"
     robot: str = Field(default=DEFAULT_ROBOT, max_length=MAX_ID_CHARS)
@@ -436,7 +445,11 @@ class Observation(Message):
 
 
 class Plan(Message):
-    """``aif/<robot>/plan``: the first T_a steps of the chosen sequence."""
+    """``aif/<robot>/plan``: the first T_a steps of the chosen sequence.
+
+    ``stamp`` is when the selector made it, on the clock of its heartbeat's stamps: the bridge
+    plays it only while the selector's heartbeat names it (or the plan queued behind it), and
+    drops it at the first heartbeat made after it that names another (``Heartbeat``)."""
 
     kind: ClassVar[str] = "plan"
     plan_id: str = Field(max_length=MAX_ID_CHARS)
@@ -458,7 +471,7 @@ class Plan(Message):
         if len(self.actions) == 0:
             raise ValueError("actions must hold at least one step, got 0")
         _cap("actions", len(self.actions), MAX_PLAN_STEPS, "steps")
-        if len(self.actions) * self.dt > MAX_PLAN_S:
+        if len(self.actions) * self.dt > MAX_PLAN_S + 1e-9:  # 64 × 0.2 is 12.8 in floats too
             raise ValueError(f"actions: {len(self.actions)} steps x dt {self.dt} s = "
                              f"{len(self.actions) * self.dt:.1f} s exceeds the cap {MAX_PLAN_S} s")
 
@@ -467,7 +480,10 @@ class Heartbeat(Message):
     """``aif/<robot>/selector/heartbeat``: the selector vouches for its plans (the dead-man).
 
     The bridge plays a plan of ``episode`` only while the last heartbeat is younger than its
-    lease (``presets.PLAN_LEASE_S``); a selector, router or link that fails stops the robot."""
+    lease (``presets.PLAN_LEASE_S``); a selector, router or link that fails stops the robot.
+    ``plan_id`` names the last plan the selector sent ('' none), ``stamp`` when the heartbeat
+    was made (the clock of ``Plan.stamp``): a plan it does not name, nor the plan queued behind
+    it, is one the selector does not stand behind, and the bridge drops it (issue 23)."""
 
     kind: ClassVar[str] = "heartbeat"
     episode: int = Field(ge=0)
@@ -498,7 +514,10 @@ class Goal(Message):
 
 
 class Episode(Message):
-    """``aif/<robot>/episode``: start a new episode; belief, n and plans are cleared."""
+    """``aif/<robot>/episode``: start a new episode; belief, n and plans are cleared.
+
+    An operator's word (and the reset of eval nav): every service switches at once, and the
+    observations of the episode left are stale from then on."""
 
     kind: ClassVar[str] = "episode"
     episode: int = Field(ge=0)

@@ -69,16 +69,37 @@ def wait_alive(session, key: str, timeout: float = 10.0) -> None:
 
 class Heartbeats:
     """Stands in for the selector's dead-man heartbeat (``selector/heartbeat``, every 0.1 s) in
-    tests that publish plans themselves: without it the bridge stops a plan after its lease."""
+    tests that publish plans themselves: without it the bridge stops a plan after its lease.
 
-    def __init__(self, session, episode: int = 0, robot: str = "tb4") -> None:
+    As the selector's, it names a plan: ``plan_id`` (settable while it runs), or by default
+    (None) the latest plan published on the robot's ``plan`` key, as the selector names the last
+    plan it sent. The bridge drops a plan that a heartbeat stamped after it does not name, so
+    plans must carry a ``stamp`` (``time.time()``, the heartbeat's clock). Following, it hears of
+    a plan only after the plan was sent (the selector names its own at once), so it stamps its
+    heartbeats ``FOLLOW_LAG_S`` early: a plan is then dropped only once unnamed for a lease."""
+
+    FOLLOW_LAG_S = 1.0
+
+    def __init__(self, session, episode: int = 0, robot: str = "tb4",
+                 plan_id: str | None = None) -> None:
         import threading
 
         from aifnav import protocol
 
         self.session, self.episode, self.robot = session, episode, robot
+        self.plan_id = plan_id or ""
+        self._lag = self.FOLLOW_LAG_S if plan_id is None else 0.0
         self._stop = threading.Event()
         self._key = protocol.key_heartbeat(robot)
+        self._follow = None
+        if plan_id is None:
+            def follow(sample) -> None:
+                try:
+                    self.plan_id = protocol.decode(protocol.Plan,
+                                                   sample.payload.to_bytes()).plan_id
+                except protocol.ProtocolError:
+                    pass
+            self._follow = session.declare_subscriber(protocol.key_plan(robot), follow)
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
@@ -89,14 +110,18 @@ class Heartbeats:
 
         seq = 0
         while not self._stop.is_set():
-            self.session.put(self._key, protocol.Heartbeat(episode=self.episode, seq=seq,
-                                                           stamp=time.time()).encode())
+            self.session.put(self._key, protocol.Heartbeat(
+                episode=self.episode, seq=seq, plan_id=self.plan_id,
+                stamp=time.time() - self._lag).encode())
             seq += 1
             self._stop.wait(0.1)
 
     def stop(self) -> None:
         self._stop.set()
         self._thread.join()
+        if self._follow is not None:
+            self._follow.undeclare()
+            self._follow = None
 
     def __enter__(self) -> Heartbeats:
         return self

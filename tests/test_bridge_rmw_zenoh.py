@@ -130,7 +130,9 @@ class RmwZenohTurtleBot:
 
 
 def _plan(v, w, steps, dt=0.2, pid="p1"):
-    return protocol.Plan(plan_id=pid, actions=np.tile([[v, w]], (steps, 1)), dt=dt).encode()
+    # stamped now, as the selector's (the heartbeat that follows plans names it from then on)
+    return protocol.Plan(plan_id=pid, actions=np.tile([[v, w]], (steps, 1)), dt=dt,
+                         stamp=time.time()).encode()
 
 
 @pytest.fixture

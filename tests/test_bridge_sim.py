@@ -63,12 +63,18 @@ def _state(b, since=-1):
                              3.0)
 
 
+def _put(b, plan: protocol.Plan) -> None:
+    """Publish ``plan`` stamped now, as the selector does (the heartbeat's clock): the bridge
+    drops a plan that a heartbeat made after it does not name."""
+    b.put(protocol.key_plan(), plan.model_copy(update={"stamp": time.time()}).encode())
+
+
 def _run_plan(b, actions, episode=1, pid="p", **fields):
     """Publish a plan and vouch for it (the selector's heartbeat) until it has run."""
     plan = protocol.Plan(plan_id=pid, episode=episode, actions=np.asarray(actions), dt=0.2,
                          **fields)
     with Heartbeats(b, episode):
-        b.put(protocol.key_plan(), plan.encode())
+        _put(b, plan)
         deadline = time.monotonic() + 2 + 0.3 * len(actions)
         time.sleep(0.3)
         while _state(b).plan_active and time.monotonic() < deadline:
@@ -174,8 +180,7 @@ def test_selector_liveliness_delete_aborts_the_plan(sim_net):
     token = transport.declare_alive(b, protocol.DEFAULT_ROBOT, "selector", "full")
     time.sleep(0.3)
     with Heartbeats(b, episode=1):
-        b.put(protocol.key_plan(), protocol.Plan(plan_id="long", episode=1,
-                                                 actions=np.tile([[0.1, 0.0]], (50, 1))).encode())
+        _put(b, protocol.Plan(plan_id="long", episode=1, actions=np.tile([[0.1, 0.0]], (50, 1))))
         time.sleep(0.5)
         assert _state(b).plan_active
         token.undeclare()
@@ -193,14 +198,14 @@ def test_silent_producer_stops_the_plan_and_lockstep_resumes_exactly(sim_net):
     plan = protocol.Plan(plan_id="silent", episode=1, actions=np.tile([[0.1, 0.2]], (steps, 1)))
     if lockstep:  # the plan alone renews the lease once; time stops when it lapses
         bridge.player.lease_s = 1e-3  # lapse at once, so the freeze is seen mid-plan
-        b.put(protocol.key_plan(), plan.encode())
+        _put(b, plan)
         time.sleep(0.5)
         frozen = _state(b)
         assert frozen.plan_active and frozen.step < steps and frozen.last_cmd == (0.0, 0.0)
         time.sleep(0.3)
         assert _state(b).step == frozen.step  # no heartbeat: time stays frozen
         bridge.player.lease_s = 0.3
-        with Heartbeats(b, episode=1):
+        with Heartbeats(b, episode=1, plan_id="silent"):
             deadline = time.monotonic() + 10
             while _state(b).plan_active and time.monotonic() < deadline:
                 time.sleep(0.05)
@@ -211,7 +216,7 @@ def test_silent_producer_stops_the_plan_and_lockstep_resumes_exactly(sim_net):
         assert st.pose.y == pytest.approx(want[1], abs=0.01)
     else:
         with Heartbeats(b, episode=1):
-            b.put(protocol.key_plan(), plan.encode())
+            _put(b, plan)
             time.sleep(0.6)
             assert _state(b).plan_active
         t_silent = time.monotonic()
@@ -237,8 +242,7 @@ def test_restarted_bridge_rejoins_the_episode_the_heartbeat_names(zenoh_pair):
             while not any(o.episode == 77 for o in got) and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert bridge.episode == 77 and any(o.episode == 77 and o.step == 0 for o in got)
-            b.put(protocol.key_plan(), protocol.Plan(plan_id="p", episode=77,
-                                                     actions=[[0.1, 0.0]] * 3).encode())
+            _put(b, protocol.Plan(plan_id="p", episode=77, actions=[[0.1, 0.0]] * 3))
             deadline = time.monotonic() + 5
             while _state(b).step < 3 and time.monotonic() < deadline:
                 time.sleep(0.05)
@@ -260,21 +264,21 @@ def test_a_plan_sent_early_plays_after_the_running_plan_never_cutting_it_short(s
                            after="first")
     if lockstep:  # freeze the first plan mid-way: the second arrives while it plays
         bridge.player.lease_s = 1e-3
-        b.put(protocol.key_plan(), first.encode())
+        _put(b, first)
         time.sleep(0.5)
         frozen = _state(b)
         assert frozen.plan_id == "first" and frozen.step < 10
-        b.put(protocol.key_plan(), second.encode())
+        _put(b, second)
         time.sleep(0.3)
         assert _state(b).plan_id == "first" and bridge.player.queued == "second"
         bridge.player.lease_s = 0.3
-        beats = Heartbeats(b, episode=1)
+        beats = Heartbeats(b, episode=1, plan_id="second")  # the selector's last plan
     else:
         beats = Heartbeats(b, episode=1)
-        b.put(protocol.key_plan(), first.encode())
+        _put(b, first)
         time.sleep(0.7)  # about 3 of its 10 steps
         assert _state(b).plan_id == "first"
-        b.put(protocol.key_plan(), second.encode())
+        _put(b, second)
         time.sleep(0.3)
         assert _state(b).plan_id == "first" and bridge.player.queued == "second"
     with beats:

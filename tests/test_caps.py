@@ -111,7 +111,8 @@ def test_nan_and_inf_scalars_are_refused():
 
 
 @pytest.mark.parametrize("steps, dt, what", [(1000, 0.2, "steps 1000 exceeds the cap 256"),
-                                             (200, 5.0, "exceeds the cap 60.0 s")])
+                                             (200, 5.0, "exceeds the cap 12.8 s"),
+                                             (65, 0.2, "= 13.0 s exceeds the cap 12.8 s")])
 def test_plan_length_and_duration_are_capped(steps, dt, what):
     text = _err(lambda: _decode(protocol.Plan, plan_id="p", dt=dt,
                                 actions=_nd(np.zeros((steps, 2), np.float32))))

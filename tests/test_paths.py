@@ -67,16 +67,18 @@ def test_no_argparse_default_is_relative_to_the_cwd():
     assert not found, found
 
 
-def test_eval_rank_runs_outside_the_checkout(tmp_path):
-    """The issue's failure: ``--feature`` defaulted to ``models/feature`` under the cwd."""
+def test_eval_rank_runs_outside_the_checkout(tmp_path, monkeypatch):
+    """The issue's failure: ``--feature`` defaulted to ``models/feature`` under the cwd. In this
+    process (the CLI as its entry point calls it), so torch is not imported a second time."""
+    from aifnav import cli
+
     out = tmp_path / "rank"
-    cmd = [sys.executable, "-m", "aifnav.cli", "eval", "rank",
-           "--checkpoints", str(paths.model_dir("mtrssm")), "--policy",
-           str(paths.model_dir("diffusion")), "--states", "1", "--candidates", "2",
-           "--horizon", "8", "--warmup", "2", "--out", str(out)]
-    res = subprocess.run(cmd, cwd=tmp_path, env=_env(MUJOCO_GL="egl", OMP_NUM_THREADS="1"),
-                         capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr[-2000:]
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    assert cli.main(["eval", "rank", "--checkpoints", str(paths.model_dir("mtrssm")),
+                     "--policy", str(paths.model_dir("diffusion")), "--states", "1",
+                     "--candidates", "2", "--horizon", "8", "--warmup", "2",
+                     "--out", str(out)]) == 0
     meta = json.loads((out / "rank.json").read_text())
     assert Path(meta["args"]["feature"]) == ROOT / "models" / "feature"
     assert list(meta["models"]) == ["mtrssm"]

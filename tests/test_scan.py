@@ -344,7 +344,8 @@ def lidar_net(endpoint):
 
 
 def _plan(v, steps=25, pid="fwd") -> bytes:
-    return protocol.Plan(plan_id=pid, actions=np.tile([[v, 0.0]], (steps, 1)), dt=0.2).encode()
+    return protocol.Plan(plan_id=pid, actions=np.tile([[v, 0.0]], (steps, 1)), dt=0.2,
+                         stamp=time.time()).encode()  # now, as the selector stamps its plans
 
 
 def _until_stopped(bridge) -> None:
@@ -449,9 +450,10 @@ def _drive_into_the_wall(zenoh_pair, monitor: bool):
                                           episode=1)
         # generous: the first reset makes the EGL context, seconds on a loaded machine
         transport.request(b, protocol.key_bridge_reset(), req, protocol.Observation, 30.0)
-        plan = protocol.Plan(plan_id="wall", episode=1, actions=np.tile([[0.3, 0.0]], (15, 1)))
         with Heartbeats(b, 1):
-            b.put(protocol.key_plan(), plan.encode())
+            b.put(protocol.key_plan(), protocol.Plan(
+                plan_id="wall", episode=1, actions=np.tile([[0.3, 0.0]], (15, 1)),
+                stamp=time.time()).encode())
             _until(lambda: len(obs) >= 2, what="the plan running")
             _until(lambda: not bridge.player.active, 10.0, "the plan over")
         state = transport.request(b, protocol.key_bridge_state(), protocol.BridgeStateRequest(),

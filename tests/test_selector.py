@@ -496,8 +496,9 @@ def test_the_range_term_enters_g_from_the_latest_scan_when_the_method_says(net, 
         v = np.linspace(0.0, 0.3, C)
         G = efe.combine(np.repeat((2 - 5 * v)[:, None], T_F, 1),
                         np.repeat((1 - 3 * v)[:, None], T_F, 1), 0, "full")
-        if cfg.range.enabled:  # the faster a candidate drives at the wall, the larger its term
-            assert rep.range.shape == (C, T_F) and (np.diff(rep.range.mean(1)) > 0).all()
+        if cfg.range.enabled:  # standing still keeps its clearance; driving at the wall pays
+            r = rep.range.mean(1)
+            assert rep.range.shape == (C, T_F) and r[0] < 1e-3 and (r[1:] > 1.0).all()
             assert np.allclose(rep.G, G + rep.range.mean(1), atol=1e-4)
             assert rep.chosen == int(np.argmin(G + rep.range.mean(1)))
         else:

@@ -181,7 +181,7 @@ HEADER = ["| method | success % (all) | Exp | NoExp | collisions / trial | press
           "|---|---|---|---|---|---|---|---|---|"]
 
 METHOD_FILE = "method.json"  # the resolved method, beside trials.jsonl
-NO_MONITOR = "-nomonitor"  # the folder suffix of trials run with the collision monitor off
+MONITOR = "-monitor"  # the folder suffix of trials run with the bridge's collision monitor on
 
 
 def table_row(method: str, s: dict, label: str = "") -> str:
@@ -201,8 +201,8 @@ def method_label(folder: Path) -> str:
     return resolve(path).label() if path.exists() else ""
 
 
-def table_markdown(cfg: MethodConfig, setting: str, s: dict, monitor: bool = True) -> str:
-    name = cfg.name + ("" if monitor else " (no monitor)")
+def table_markdown(cfg: MethodConfig, setting: str, s: dict, monitor: bool = False) -> str:
+    name = cfg.name + (" + collision monitor" if monitor else "")
     return "\n".join([f"### {name} — {setting} setting ({s['trials']} trials, "
                       f"{s['retried']} retried)", "", *HEADER, table_row(name, s, cfg.label()), ""])
 
@@ -212,12 +212,12 @@ def tables_markdown(out: Path, setting: str) -> str:
     bounds (random, render, oracle), each over the trials it has."""
     order = [m for m in METHODS if m not in BOUNDS] + list(BOUNDS)
     rows = []
-    for method, suffix in itertools.product(order, ("", NO_MONITOR)):
+    for method, suffix in itertools.product(order, ("", MONITOR)):
         folder = out / f"{method}-{setting}{suffix}"
         done = load_done(folder / "trials.jsonl")
         if done:
             monitored = all(r.get("monitor", False) for r in done.values())
-            name = method + ("" if monitored else " (no monitor)")
+            name = method + (" + collision monitor" if monitored else "")
             rows.append(table_row(name, summarize(list(done.values())), method_label(folder)))
     return "\n".join([f"### {setting} setting: the methods, then the bounds (sim only; trials "
                       f"in parentheses)", "", *HEADER, *rows, ""])
@@ -257,10 +257,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--contact", default=DEFAULT_CONTACT, choices=CONTACT_MODELS,
                         help="--launch: the sim's contact model (aifnav.sim.room; reflex: the "
                              "Create 3's bump reflex and backup limit); written in every row")
-    parser.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=True,
-                        help="--launch: the bridge's collision monitor, on as on a real robot; "
-                             "--no-monitor (the camera-only methods): trials go to "
-                             "METHOD-SETTING-nomonitor")
+    parser.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=False,
+                        help="--launch: the bridge's collision monitor on, as on a real robot "
+                             "(off in the sim by default, services/robot_bridge/service.py says "
+                             "why); its trials go to METHOD-SETTING-monitor")
     parser.add_argument("--robot", default=protocol.DEFAULT_ROBOT)
     parser.add_argument("--record", default=None, metavar="DIR",
                         help="record every trial as DIR/case_<case>_<trial>.mcap (Foxglove)")
@@ -317,7 +317,7 @@ def method_of_folder(out: Path, cfg: MethodConfig) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = method_from_args(args)
-    out = Path(args.out) / f"{cfg.name}-{args.setting}{'' if args.monitor else NO_MONITOR}"
+    out = Path(args.out) / f"{cfg.name}-{args.setting}{MONITOR if args.monitor else ''}"
     (out / "plots").mkdir(parents=True, exist_ok=True)
     method_of_folder(out, cfg)
     jsonl = out / "trials.jsonl"

@@ -14,10 +14,22 @@ both at once.
 The dead-man is a lease on top of it: with ``lease_s`` set, a step is due only while the plan's
 producer renewed the lease (its heartbeat) less than ``lease_s`` ago; a lapsed lease drops the
 plan, so a producer that dies, freezes or is cut off stops the robot within ``lease_s`` + a tick.
+
+The heartbeat vouches for one plan, not for any (issue 23): it names the producer's last plan,
+and a plan plays only while the latest heartbeat names it or the plan queued behind it. A plan
+the heartbeat does not name is disowned (dropped with its queue, or refused when it arrives) once
+the heartbeat was made after it (``Heartbeat.stamp`` past ``Plan.stamp``, both the producer's
+clock), so a plan nobody sent stops at the next heartbeat. Two waits keep the producer's own
+plans playing: a heartbeat naming a plan not here yet may be ahead of it (the heartbeat travels
+express, plans do not), and a plan stamped after the latest heartbeat may be named by the next;
+each is given one lease at most, so a plan stamped in the future plays no longer than that.
+While no heartbeat comes the lease alone rules (in lockstep a lapse freezes, it does not drop).
 """
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import threading
 from dataclasses import dataclass
 
@@ -32,12 +44,19 @@ def clip_command(v: float, w: float) -> tuple[float, float]:
             float(np.clip(w, -presets.MAX_ANGULAR, presets.MAX_ANGULAR)))
 
 
+# A heartbeat stamped this soon after a plan may not know of it yet: a producer names its plan
+# a moment after stamping it, and a slewed wall clock may step back a few milliseconds.
+SENT_SLACK_S = 0.05
+
+
 @dataclass
 class ActivePlan:
     plan_id: str
     actions: np.ndarray  # (T_a, 2)
     dt: float
     start: float  # clock time of step 0 (wall seconds, or step index in lockstep)
+    stamp: float = 0.0  # when its producer made it (Plan.stamp: the producer's clock)
+    loaded: float = 0.0  # clock time it arrived here
 
 
 class PlanPlayer:
@@ -53,12 +72,55 @@ class PlanPlayer:
         self.lease_s = lease_s
         self._lease_until = float("-inf")
         self.lapsed = 0  # plans dropped because the lease ran out
+        self.disowned = 0  # plans dropped or refused because the heartbeat named another
+        self._named = ""  # the plan the latest heartbeat names
+        self._named_sent: float | None = None  # its stamp (the producer's clock); None: none yet
+        self._named_since = float("-inf")  # clock time heartbeats began to name it
+        self._seen: collections.deque[str] = collections.deque(maxlen=8)  # plans loaded lately
 
-    def renew(self, now: float) -> None:
-        """The producer is alive at clock ``now`` (a heartbeat): steps stay due until
-        ``now + lease_s``."""
+    def renew(self, now: float, named: str, sent: float) -> str:
+        """A heartbeat at clock ``now``, stamped ``sent``, naming plan ``named`` ('' none): steps
+        stay due until ``now + lease_s``, for the plan it names. Returns the id of a plan it
+        disowns, dropped with its queue ('' none)."""
         with self._lock:
             self._lease_until = now + (self.lease_s or 0.0)
+            if named != self._named or self._named_sent is None:
+                self._named, self._named_since = named, now
+            self._named_sent = sent
+            return self._drop_disowned(now)
+
+    @property
+    def named(self) -> str:
+        """The plan the latest heartbeat named."""
+        with self._lock:
+            return self._named
+
+    def check(self, now: float) -> str:
+        """Drop the plan (and its queue) if the latest heartbeat disowns it at clock ``now`` (a
+        wait ran out); returns the id dropped ('' none)."""
+        with self._lock:
+            return self._drop_disowned(now)
+
+    def _disowns(self, plan: ActivePlan, now: float, queued: ActivePlan | None = None) -> bool:
+        """Whether the latest heartbeat disowns ``plan`` (queued: the plan behind it)."""
+        if self.lease_s is None or self._named_sent is None or not self._leased(now):
+            return False  # no dead-man, or no heartbeat now: the lease alone rules
+        named = self._named
+        if named == plan.plan_id or (queued is not None and named == queued.plan_id):
+            return False
+        if named and named not in self._seen and now - self._named_since <= self.lease_s:
+            return False  # it names a plan that may be on its way here
+        if self._named_sent < plan.stamp + SENT_SLACK_S and now - plan.loaded <= self.lease_s:
+            return False  # made before the plan: the next one may name it
+        return True
+
+    def _drop_disowned(self, now: float) -> str:
+        if self._plan is None or not self._disowns(self._plan, now, self._next):
+            return ""
+        pid = self._plan.plan_id
+        self._plan = self._next = None
+        self.disowned += 1
+        return pid
 
     def leased(self, now: float) -> bool:
         with self._lock:
@@ -68,13 +130,20 @@ class PlanPlayer:
         return self.lease_s is None or now <= self._lease_until
 
     def load(self, plan_id: str, actions: np.ndarray, dt: float, start: float,
-             after: str = "") -> bool:
+             after: str = "", stamp: float = float("inf")) -> bool | None:
         """A new plan from step 0 at clock ``start``, or, when ``after`` names the plan playing
         and that plan has steps left at ``start``, from where that plan ends. A plan is itself a
-        sign of life of its producer, so it renews the lease too. Returns whether it was queued."""
+        sign of life of its producer, so it renews the lease too. ``stamp``: when its producer
+        made it (``Plan.stamp``; unknown: as if after every heartbeat). Returns whether it was
+        queued; None when it was refused (the latest heartbeat, made after it, names another
+        plan), leaving what plays as it was."""
         actions = np.asarray(actions, np.float32).reshape(-1, 2)
-        new = ActivePlan(plan_id, actions, float(dt), float(start))
+        new = ActivePlan(plan_id, actions, float(dt), float(start), float(stamp), float(start))
         with self._lock:
+            if self._disowns(new, float(start)):
+                self.disowned += 1
+                return None
+            self._seen.append(plan_id)
             self._lease_until = max(self._lease_until, float(start) + (self.lease_s or 0.0))
             cur = self._plan
             if after and cur is not None and cur.plan_id == after and (
@@ -104,11 +173,12 @@ class PlanPlayer:
         """The playing plan is past its end: the queued one starts at that end time."""
         end = self._plan.start + len(self._plan.actions) * self._plan.dt
         nxt, self._next = self._next, None
-        self._plan = None if nxt is None else ActivePlan(nxt.plan_id, nxt.actions, nxt.dt, end)
+        self._plan = None if nxt is None else dataclasses.replace(nxt, start=end)
 
     def due(self, now: float) -> tuple[str, int, tuple[float, float]] | None:
         """(plan_id, step index, command) due at clock ``now`` or None when no step is due."""
         with self._lock:
+            self._drop_disowned(now)
             plan = self._plan
             if plan is None:
                 return None

@@ -17,21 +17,30 @@ dead-man: a step is due only while the selector's heartbeat (or a plan) came les
 ``lease_s`` (0.3 s) ago, so a selector, router or link that dies, freezes or is cut stops the robot
 within 0.35 s whatever else failed; in lockstep a lapsed lease freezes time instead (the robot is
 at zero either way) and the plan goes on when the heartbeat is back, so evaluation stays exact.
+The heartbeat vouches for one plan (issue 23): it names the selector's last plan, and a plan it
+does not name (nor the plan queued behind it) is dropped at the first heartbeat made after it, or
+refused when it arrives (``player.py``), so a plan nobody sent stops within a heartbeat or two.
 
 The collision monitor (``monitor.py``, issue 22) is the last line: every command, at every
 control tick (ros2) or model step (sim), passes through it against the latest scan; a step that
 would bring the scan into the stop zone keeps only its rotation and drops the rest of its plan,
 and the next observation says why (``Observation.monitor``; ``BridgeState.monitor*``). It needs
-nothing upstream, so it works when every other service is gone. On by default wherever there
-is a scan: on a real robot and in the sim with its LiDAR, so the twin drives as the robot does
-(``--no-monitor``: off, for the camera-only methods and the trials recorded before it).
+nothing upstream, so it works when every other service is gone. On by default for a real robot;
+off in the sim (``--monitor`` turns it on): with it the default method lost ~28 points of success
+in the twin (results/nav/range: stopped short of obstacles, without the reflex's back-off, its
+plans were cut again and again), so the twin's evaluations measure both and say which.
 
 The robot's own topics (cmd_vel out; camera, odometry, hazards, scan in) may travel on a second
 session straight to the robot's ``zenoh-bridge-ros2dds`` (``--robot-config``), so that the stop
 command reaches the robot even when the aifnav router or the link to the GPU host is what failed.
 
-Recovery: a bridge that has not been told an episode since it started adopts the one the
-selector's heartbeat names, so a restarted bridge rejoins the running episode by itself.
+Recovery: a bridge that has not been told an episode since it started (nor heard a heartbeat of
+its own) adopts the one the selector's heartbeat names, so a restarted bridge rejoins the running
+episode by itself. Once told, the episode is the bridge's (issue 23): the selector follows the
+bridge's observations, and when its heartbeat names another episode for
+``presets.EPISODE_REANNOUNCE_S`` while this bridge's stream stands still (lockstep: time is
+frozen), the bridge sends its latest observation again, ``presets.EPISODE_CONFIRM`` times, which
+brings back a selector that observations led away.
 """
 
 from __future__ import annotations
@@ -87,8 +96,8 @@ class BridgeConfig(BaseModel):
     seed: int = 0
     contact: str = DEFAULT_CONTACT  # the room's contact model (aifnav.sim.room.CONTACT_MODELS)
     lidar: bool = True  # sim: every observation carries the simulated RPLIDAR's scan
-    # the collision monitor (monitor.py); None: on wherever there is a scan (a real robot, the
-    # sim with its LiDAR), as the twin must drive as the robot does
+    # the collision monitor (monitor.py); None: on for a real robot (a streaming backend), off
+    # in the sim (the module's docstring says why)
     monitor: bool | None = None
 
 
@@ -105,8 +114,7 @@ class Bridge:
         # lockstep: the bridge's clock stands still while no plan runs (sim evaluation)
         self.lockstep = isinstance(backend, SteppedBackend) and cfg.lockstep
         self.player = PlanPlayer(cfg.lease_s, lockstep=self.lockstep)
-        has_lidar = isinstance(backend, StreamingBackend) or getattr(backend, "lidar", False)
-        on = cfg.monitor if cfg.monitor is not None else bool(has_lidar)
+        on = cfg.monitor if cfg.monitor is not None else isinstance(backend, StreamingBackend)
         if on and isinstance(backend, SteppedBackend) and not getattr(backend, "lidar", True):
             raise ValueError("monitor needs the sim's lidar: got monitor=True with lidar off")
         self.monitor = CollisionMonitor() if on else None
@@ -116,8 +124,12 @@ class Bridge:
         self.stop = threading.Event()
         self.episode = 0
         self.seed: int | None = None  # the trial's, from the reset that began the episode
-        self.fresh = True  # no episode told since start: adopt the selector's (recovery)
+        self.fresh = True  # no episode told nor shared since start: adopt the selector's
         self.gate = EpisodeGate(0)
+        self._obs_bytes = b""  # the latest observation as sent, and when (monotonic)
+        self._obs_at = float("-inf")
+        self._apart_since: float | None = None  # the selector's heartbeat in another episode
+        self._announced = float("-inf")
         self.producers = protocol.Presence(PRODUCERS)
         self.step = 0
         self.last_cmd = (0.0, 0.0)
@@ -207,9 +219,14 @@ class Bridge:
                         plan.episode, self.episode)
             return
         start = time.monotonic()
+        queued = self.player.load(plan.plan_id, plan.actions, plan.dt, start, plan.after,
+                                  plan.stamp)
+        if queued is None:
+            log.warning("refused plan %s: the selector's heartbeat, made after it, names %r",
+                        plan.plan_id, self.player.named)
+            return
         if plan.stop_on_bump:
             self._stop_on_bump.append(plan.plan_id)
-        queued = self.player.load(plan.plan_id, plan.actions, plan.dt, start, plan.after)
         self._plan_event.set()
         log.debug("plan %s: %d steps%s", plan.plan_id, len(plan.actions),
                   f", queued after {plan.after}" if queued else "")
@@ -240,11 +257,43 @@ class Bridge:
         except protocol.ProtocolError as exc:
             log.error("dropped malformed heartbeat: %s", exc)
             return
+        now = time.monotonic()
         if hb.episode != self.episode:
             if self.fresh and hb.episode not in self.gate.retired:
                 self._adopt(hb.episode)
+            else:
+                self._apart(hb.episode, now)
             return
-        self.player.renew(time.monotonic())
+        self._apart_since = None
+        self.fresh = False  # in the selector's episode: joined (no adopting another from now)
+        dropped = self.player.renew(now, hb.plan_id, hb.stamp)
+        if dropped:
+            log.warning("plan %s dropped (robot stopped): the selector's heartbeat names %r",
+                        dropped, hb.plan_id)
+
+    def _vouched(self) -> None:
+        """A loop's tick: drop a plan the heartbeat disowns once its wait ran out."""
+        dropped = self.player.check(time.monotonic())
+        if dropped:
+            log.warning("plan %s dropped (robot stopped): the selector's heartbeat names %r",
+                        dropped, self.player.named)
+
+    def _apart(self, episode: int, now: float) -> None:
+        """The selector is in ``episode``, not this bridge's: in real time the stream says the
+        bridge's episode every step (the selector follows it after EPISODE_CONFIRM); where the
+        stream stands still, the latest observation is sent again."""
+        if self._apart_since is None:
+            self._apart_since = now  # for a moment at every episode message: not yet a fault
+            log.info("the selector's heartbeat names episode %d; this bridge is in %d",
+                     episode, self.episode)
+        if (self.stop.is_set() or now - self._apart_since < presets.EPISODE_REANNOUNCE_S
+                or now - self._announced < presets.EPISODE_REANNOUNCE_S
+                or now - self._obs_at < 2 * self.cfg.dt or not self._obs_bytes):
+            return
+        self._announced = now
+        for _ in range(presets.EPISODE_CONFIRM):
+            self.pub_obs.put(self._obs_bytes)
+        log.warning("episode %d re-announced: the latest observation sent again", self.episode)
 
     def _adopt(self, episode: int) -> None:
         """A restarted bridge rejoins the episode the selector is in (no person in the loop)."""
@@ -354,7 +403,9 @@ class Bridge:
             action=action, collision=frame.collision, plan_id=plan_id, lockstep=self.lockstep,
             seed=self.seed, scan=frame.scan, monitor=self._note)
         self._note = ""
-        self.pub_obs.put(obs.encode())
+        self._obs_bytes = obs.encode()
+        self.pub_obs.put(self._obs_bytes)
+        self._obs_at = time.monotonic()
         if frame.collision and plan_id and plan_id in self._stop_on_bump:
             self.player.abort()  # its queue too: planned from where this plan would have ended
             log.info("plan %s ended at a contact onset (stop_on_bump)", plan_id)
@@ -414,6 +465,7 @@ class Bridge:
             self._plan_event.clear()
             k, current = 0, self.player.plan_id
             while not self.stop.is_set():
+                self._vouched()
                 pid = self.player.plan_id
                 if pid != current:  # replaced or aborted mid-plan
                     if not pid:
@@ -436,6 +488,7 @@ class Bridge:
         """Sim clock = wall clock: one model step every dt, zero when no plan step is due."""
         next_t = time.monotonic()
         while not self.stop.is_set():
+            self._vouched()
             due = self.player.due(time.monotonic())
             self._advance(due[2] if due else (0.0, 0.0), self.cfg.dt, due[0] if due else "")
             next_t += self.cfg.dt
@@ -446,6 +499,7 @@ class Bridge:
         period = 1.0 / self.cfg.control_hz
         quiet_since = time.monotonic()
         while not self.stop.is_set():
+            self._vouched()
             now = time.monotonic()
             due = self.player.due(now)
             cmd = due[2] if due else (0.0, 0.0)
@@ -521,8 +575,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lidar", action=argparse.BooleanOptionalAction, default=True,
                         help="sim: the simulated RPLIDAR A1M8's scan in every observation")
     parser.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=None,
-                        help="the collision monitor on the scan (default: on wherever there is "
-                             "a scan: ros2, and the sim with its LiDAR)")
+                        help="the collision monitor on the scan (default: on for ros2, off in "
+                             "the sim)")
     parser.add_argument("--ros-transport", choices=ros_link.ROS_TRANSPORTS, default="ros2dds",
                         help="ros2: zenoh-bridge-ros2dds on the robot (ros2dds) or the robot's "
                              "nodes on rmw_zenoh_cpp (rmw_zenoh)")

@@ -19,8 +19,11 @@ the id of the plan it is playing, and the first one carrying a new plan's id fix
 (a plan can start many steps after the decision that made it began). The selector vouches for its
 plans with a heartbeat on ``selector/heartbeat`` while the services its plans come from are
 alive (the bridge's dead-man, DESIGN §4); it plans only while a bridge is alive, on observations
-of that bridge. A restarted selector takes the episode from the observations and the goal from
-the world model, which holds it too (``goal`` queryable), so it rejoins with no person in the loop.
+of that bridge. The episode is the bridge's: the selector follows an episode message, or
+``presets.EPISODE_CONFIRM`` of the bridge's observations of a new episode in a row, never one stray
+observation (``aifnav/episodes.py``). A restarted selector takes the episode from the observations
+and the goal from the world model, which holds it too (``goal`` queryable), so it rejoins with no
+person in the loop.
 """
 
 from __future__ import annotations
@@ -134,7 +137,10 @@ class Selector:
         self.last_obs_time = 0.0
         self.goal: protocol.Goal | None = None
         self.episode = 0
-        self.gate = EpisodeGate(0)
+        # the bridge's episode: an episode message, or EPISODE_CONFIRM of its observations in a
+        # row, never one stray observation (aifnav/episodes.py)
+        self.gate: EpisodeGate[protocol.Observation] = EpisodeGate(
+            0, confirm=presets.EPISODE_CONFIRM)
         self.n = 0
         self.outstanding: Outstanding | None = None  # the last plan sent
         self.overlap = Overlap(cfg.lead, cfg.dt, self.planning.overlap, cap=self.planning.execute)
@@ -193,24 +199,37 @@ class Selector:
             log.error("dropped malformed observation: %s", exc)
             return
         with self.lock:
-            seen = self.gate.on_obs(obs.episode)
-            if seen == "stale":
+            was = self.gate.candidate
+            seen = self.gate.on_obs(obs.episode, obs.step, obs)
+            if seen == "held" and was != obs.episode:  # once a run of them
+                log.warning("observation of episode %d (step %d) held: this selector is in "
+                            "episode %d until an episode message or %d of them in a row",
+                            obs.episode, obs.step, self.episode, presets.EPISODE_CONFIRM)
+            if seen in ("stale", "held"):
                 return
             if seen == "switched":
-                self._clear(obs.episode, "new episode (first observation)")
-            if self.obs and obs.step < self.obs[-1].step:
-                self.obs.clear()  # the bridge was reset within the episode
-            self.obs.append(obs)
-            self.last_obs_time = time.monotonic()
-            if self.outstanding is not None:
-                self.outstanding.on_obs(obs)
-                if self.outstanding.behind is not None:
-                    self.outstanding.behind.on_obs(obs)
-                if obs.collision and self.planning.stop_on_bump:
-                    self._bumped(obs.plan_id)
-                elif obs.monitor.startswith("stop"):  # the bridge's collision monitor cut it
-                    self._bumped(obs.plan_id)
+                self._clear(obs.episode, "new episode (the bridge's observations)")
+                for held in self.gate.take_held():
+                    self._take(held)
+            self._take(obs)
         self.wake.set()
+
+    def _take(self, obs: protocol.Observation) -> None:
+        """One observation of the current episode into the books (caller holds the lock)."""
+        if self.obs and (obs.step, obs.stamp) == (self.obs[-1].step, self.obs[-1].stamp):
+            return  # the same one again (a bridge re-announcing its episode)
+        if self.obs and obs.step < self.obs[-1].step:
+            self.obs.clear()  # the bridge was reset within the episode
+        self.obs.append(obs)
+        self.last_obs_time = time.monotonic()
+        if self.outstanding is not None:
+            self.outstanding.on_obs(obs)
+            if self.outstanding.behind is not None:
+                self.outstanding.behind.on_obs(obs)
+            if obs.collision and self.planning.stop_on_bump:
+                self._bumped(obs.plan_id)
+            elif obs.monitor.startswith("stop"):  # the bridge's collision monitor cut it
+                self._bumped(obs.plan_id)
 
     def _bumped(self, plan_id: str) -> None:
         """A contact began during a step of ``plan_id`` (Plan.stop_on_bump), or the bridge's
@@ -246,6 +265,8 @@ class Selector:
         with self.lock:
             if self.gate.on_episode(ep.episode):
                 self._clear(ep.episode, "new episode")
+                for held in self.gate.take_held():  # its first observations came first
+                    self._take(held)
         self.wake.set()
 
     def _clear(self, episode: int, why: str) -> None:
@@ -404,6 +425,8 @@ class Selector:
             with self.lock:
                 healthy = self.alive["policy"] and self.alive["worldmodel"]
                 out = self.outstanding
+                # names the last plan sent: the bridge plays a plan only while the heartbeat
+                # names it or the plan queued behind it (a stop plan is zero either way)
                 hb = protocol.Heartbeat(episode=self.episode, seq=self.heartbeat_seq,
                                         plan_id=out.plan_id if out else "", stamp=time.time())
                 self.heartbeat_seq += 1
@@ -487,14 +510,17 @@ class Selector:
         proposal, terms, G, chosen = replies["policy"], replies["worldmodel"], d.G, d.chosen
         futures, actions = d.candidates[:, decision.PAST_STEPS:], d.actions
         t1, t2 = t0 + d.propose_s, t0 + d.propose_s + d.score_s
-        plan = protocol.Plan(plan_id=uuid.uuid4().hex[:12], episode=episode, actions=actions,
-                             dt=self.cfg.dt, stamp=time.time(), after=after,
-                             stop_on_bump=self.planning.stop_on_bump)
         with self.lock:
             if self.episode != episode:  # an episode reset arrived mid-decision
                 raise protocol.ProtocolError("episode changed during the decision; discarded")
             if not self.obs or not self.alive["bridge"]:  # the bridge went while we decided
                 raise protocol.ProtocolError("bridge gone during the decision; discarded")
+            # stamped and named (self.outstanding) under one lock with the heartbeat's stamp
+            # and name: every heartbeat stamped later names this plan, so the bridge may take
+            # a later one that names another plan for a sign that this one is not ours
+            plan = protocol.Plan(plan_id=uuid.uuid4().hex[:12], episode=episode,
+                                 actions=actions, dt=self.cfg.dt, stamp=time.time(), after=after,
+                                 stop_on_bump=self.planning.stop_on_bump)
             self.pub_plan.put(plan.encode())
             if running is not None:
                 running.behind = None  # one plan back is all the books need

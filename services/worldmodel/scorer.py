@@ -72,7 +72,7 @@ class BoundService(EfeWorker):
     def start(self) -> BoundService:
         goal = transport.recover_goal(self.session, self.robot, timeout=0.5)
         if goal is not None:
-            self.inbox.put(("goal", self.robot, goal))
+            self.inbox.put("goal", self.robot, goal)
         self.thread.start()
         log.info("bound %s up for robot %s", self.kind, self.robot)
         return self
@@ -133,13 +133,8 @@ class BoundService(EfeWorker):
             if self.engine is not None:
                 self.belief = self.engine.initial()
 
-    def _on_efe(self, robot: str, query: zenoh.Query) -> None:
-        try:
-            req = protocol.decode(protocol.EfeRequest, transport.payload_bytes(query))
-        except protocol.ProtocolError as exc:
-            self.refuse(robot, query, str(exc))
-            return
-        self.wait(robot, Waiting(query, req))
+    def _on_efe(self, robot: str, w: Waiting) -> None:
+        self.wait(robot, w)  # decoded on admission (worker.py)
 
     def serve(self, batch: list[tuple[str, Waiting]]) -> None:
         for robot, w in batch:

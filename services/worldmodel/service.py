@@ -13,6 +13,10 @@ GPU, and on a CPU only while the batch stays in cache), at most ``MAX_PENDING`` 
 (more are refused with ``reply_err`` naming the cap). The loop, the fairness and the bound:
 ``worker.py``. ``infer_ms`` is the time of the pass that answered the request.
 
+Admission by cost (issue 23, ``admission.py``): a request costing more than the method's own
+decision allows, or one that would queue more than finishes within 2× its decision time, is
+refused at once naming its cost and the budget.
+
 It holds the goal message too and answers it on ``goal`` (beside the selector), and asks for it
 when it starts, so a restart of either one loses no goal.
 """
@@ -31,6 +35,7 @@ import zenoh
 from aifnav import method, method_cli, protocol, transport
 from aifnav.episodes import EpisodeGate, observe_seed
 from aifnav.models.worldmodel.engine import EfeCall, Engine
+from services.worldmodel.admission import Budget, budget_of, default_budget
 from services.worldmodel.worker import EfeWorker, Waiting, read
 
 log = logging.getLogger("aifnav.worldmodel")
@@ -48,7 +53,9 @@ class RobotState:
     frames: list = field(default_factory=list)
 
 
-MAX_PENDING = 32  # EFE queries waiting per robot (the selector has one, CEM one at a time)
+# EFE queries waiting per robot: the selector has one, CEM one at a time; the rest are callers
+# that gave up. Each holds its payload (≤ 8 MiB) until answered, so 8 bound that to 64 MiB a robot.
+MAX_PENDING = 8
 MAX_BATCH = 8  # requests (robots) in one batched rollout
 # Rollouts (candidates × M × N) in one pass, by device. CUDA: 8 robots at the paper's 8 × 5 × 5,
 # ~1,600 images a step (decoder activations ~0.5 GB at 60×80). CPU: batching pays only while the
@@ -63,12 +70,14 @@ class WorldModelService(EfeWorker):
 
     def __init__(self, session: zenoh.Session, engine, robots: list[str], kind: str,
                  max_batch: int = MAX_BATCH, max_rollouts: int | None = None,
-                 method_label: str = "") -> None:
+                 method_label: str = "", budget: Budget | None = None) -> None:
         """``max_rollouts`` None: the device's (``MAX_ROLLOUTS``); ``method_label``: the
-        method it was built from (name@digest), carried in every reply."""
+        method it was built from (name@digest), carried in every reply; ``budget``: what a
+        request may cost (``admission.budget_of`` the method; None: the default method's)."""
         if max_rollouts is None:
             max_rollouts = MAX_ROLLOUTS.get(torch.device(engine.device).type, 64)
-        super().__init__(robots, MAX_PENDING, max_batch, max_rollouts)
+        super().__init__(robots, MAX_PENDING, max_batch, max_rollouts,
+                         budget or default_budget())
         self.session = session
         self.engine = engine
         self.model_kind = kind
@@ -89,10 +98,12 @@ class WorldModelService(EfeWorker):
         for r in self.robots:  # a restarted world model takes the goal from who holds it
             goal = transport.recover_goal(self.session, r, timeout=0.5)
             if goal is not None:
-                self.inbox.put(("goal", r, goal))
+                self.inbox.put("goal", r, goal)
         self.thread.start()
-        log.info("world model %s up for robots %s on %s (batches of up to %d)", self.model_kind,
-                 list(self.robots), self.engine.device, self.max_batch)
+        log.info("world model %s up for robots %s on %s (batches of up to %d; a request may "
+                 "cost %d imagined steps, a robot's queue %d)", self.model_kind,
+                 list(self.robots), self.engine.device, self.max_batch, self.budget.request,
+                 self.budget.queue)
         return self
 
     def close(self) -> None:
@@ -153,22 +164,25 @@ class WorldModelService(EfeWorker):
         if state.gate.on_episode(ep.episode):
             state.belief, state.step, state.frames = self.engine.initial(), -1, []
 
-    def _on_efe(self, robot: str, query: zenoh.Query) -> None:
+    def _on_efe(self, robot: str, w: Waiting) -> None:
+        """An admitted request: its own goal's feature now, so it waits holding (D,) numbers,
+        not the decoded image."""
+        goal = w.request.goal
         try:
-            req = protocol.decode(protocol.EfeRequest, transport.payload_bytes(query))
-            goal = None if req.goal is None else req.goal.to_array("goal.image")
+            image = None if goal is None else goal.to_array("goal.image")
         except protocol.ProtocolError as exc:
-            self.refuse(robot, query, str(exc))
+            self.refuse(robot, w, str(exc))
             return
-        if goal is None and self.robots[robot].goal_feature is None:
-            self.refuse(robot, query, "EfeRequest.goal: none given and no goal set on this robot")
+        if image is None and self.robots[robot].goal_feature is None:
+            self.refuse(robot, w, "EfeRequest.goal: none given and no goal set on this robot")
             return
-        self.wait(robot, Waiting(query, req, goal))
+        w.goal = None if image is None else self.engine.feature(image)
+        self.wait(robot, w)
 
     def _call(self, robot: str, w: Waiting) -> EfeCall:
         """A ready request → the engine's call, from the robot's belief now."""
         state, req = self.robots[robot], w.request
-        goal_feature = state.goal_feature if w.goal is None else self.engine.feature(w.goal)
+        goal_feature = state.goal_feature if w.goal is None else w.goal
         prefix = req.prefix
         if prefix is not None:  # the belief may already hold some of its steps
             prefix = prefix[max(0, state.step - req.min_belief_step):]
@@ -252,8 +266,8 @@ def run(args: argparse.Namespace) -> int:
     with transport.open_session(transport.config_from_args(args)) as session:
         service = WorldModelService(session, engine, args.robot or [protocol.DEFAULT_ROBOT],
                                     engine.kind, max_batch=args.max_batch,
-                                    max_rollouts=args.max_rollouts,
-                                    method_label=cfg.label()).start()
+                                    max_rollouts=args.max_rollouts, method_label=cfg.label(),
+                                    budget=budget_of(cfg, args.models)).start()
         log.info("method %s: %s", cfg.label(), cfg.model_dump(mode="json"))
         transport.serve_until(stop, [service.thread])
         service.close()

@@ -6,15 +6,22 @@ blocking anything) until that observation has been folded in.
 
 Fleet (issue 12): the worker drains everything that has arrived before it serves, so the EFE
 requests of several robots that arrive together are answered by one batched forward pass
-(:meth:`EfeWorker.take_ready`, :meth:`EfeWorker.serve`). Fair under load: a pass takes at most one
-request per robot, the oldest ready one, and robots in the order their requests arrived (oldest
-first), up to ``max_batch``; the rest wait for the next pass, which starts at once. Bounded: at
-most ``max_pending`` queries wait per robot; more are refused at once with ``reply_err`` naming
-the cap. Refused, not replaced: a query is a promise to one caller (the selector, or CEM's
-scorer, each one at a time), so a full queue means a flood, and answering the flood's newest
-with a clear error wastes no compute and leaves every waiting caller its answer; replacing an
-older query would fail a caller that is still waiting. A cap per robot keeps one robot's flood
-from taking the others' places.
+(:meth:`EfeWorker.take_ready`, :meth:`EfeWorker.serve`); it drains only what had arrived when it
+began, so a flood that keeps coming cannot keep it from serving. Fair under load: a pass takes at
+most one request per robot, the oldest ready one, and robots in the order their requests arrived
+(oldest first), up to ``max_batch``; the rest wait for the next pass, which starts at once.
+Bounded: at most ``max_pending`` queries wait per robot; more are refused at once with
+``reply_err`` naming the cap. Refused, not replaced: a query is a promise to one caller (the
+selector, or CEM's scorer, each one at a time), so a full queue means a flood, and answering the
+flood's newest with a clear error wastes no compute and leaves every waiting caller its answer;
+replacing an older query would fail a caller that is still waiting. A cap per robot keeps one
+robot's flood from taking the others' places.
+
+Bounded in time and memory (issue 23): a query is decoded in the Zenoh callback and priced
+(``admission.py``): one over the method's budget, or one that would take the robot's queue past
+what finishes within 2× the method's decision time, is refused at once; one still waiting at its
+deadline is refused, not computed. Observations, goals and episode messages wait in a bounded
+inbox (``inbox.py``: the latest of each kind, the oldest dropped).
 
 The worker survives any exception: it is logged and answered as ``reply_err`` to the query it
 came from.
@@ -30,6 +37,8 @@ from dataclasses import dataclass, field
 
 from aifnav import protocol, transport
 from aifnav.episodes import EpisodeGate
+from services.worldmodel.admission import Budget, cost
+from services.worldmodel.inbox import Cap, Inbox
 
 log = logging.getLogger("aifnav.worker")
 
@@ -45,7 +54,14 @@ def read(cls, sample, what: str, image: bool = False):
         log.error("dropped malformed %s: %s", what, exc)
         return None
 
-WAIT_S = 30.0  # an EFE query waits this long for its observation step
+WAIT_S = 30.0  # an EFE query waits this long for its observation step, or to be served
+
+# Per robot. Observations at 5 Hz: 64 cover 12.8 s of a busy worker (two 6.4 s plans) when small
+# (the sim's 320×240 PNG, ~0.15 MB); 32 MiB keeps 13 at the cap's 1920×1080 (~2.4 MB as JPEG),
+# so a flood costs a robot ~32 MiB, not its whole backlog. Goals: only the latest counts.
+# Episode messages are a few bytes; 16 cover any honest sequence of resets.
+INBOX_CAPS = {"obs": Cap(64, 32 << 20), "goal": Cap(1, 16 << 20),
+              "episode": Cap(16, 1 << 20)}
 
 
 @dataclass
@@ -54,20 +70,27 @@ class Waiting:
 
     query: object  # zenoh.Query
     request: protocol.EfeRequest
-    goal: object = None  # the request's goal image (H, W, 3), if it brought one
+    goal: object = None  # the request's own goal, if it brought one (the world model: f(o_g))
     arrived: float = field(default_factory=time.monotonic)
+    cost: int = 0  # imagined steps (admission.cost), counted against the robot's queue
 
     @property
     def deadline(self) -> float:
         return self.arrived + WAIT_S
 
 
-def _take(query):
-    """The zenoh.Query to answer: a Waiting's, taken from it so it is answered only once."""
-    if isinstance(query, Waiting):
-        waiting = query
-        query, waiting.query = waiting.query, None
+def _take(waiting: Waiting):
+    """The zenoh.Query to answer, taken from its Waiting so it is answered only once."""
+    query, waiting.query = waiting.query, None
     return query
+
+
+def _reply_err(query, why: str) -> None:
+    try:
+        query.reply_err(why.encode())
+        query.drop()
+    except Exception:  # noqa: BLE001 - the query may be gone already
+        log.exception("could not answer an EFE query")
 
 
 def verdict(gate: EpisodeGate, step: int, req: protocol.EfeRequest) -> str | None:
@@ -89,43 +112,72 @@ def verdict(gate: EpisodeGate, step: int, req: protocol.EfeRequest) -> str | Non
 class EfeWorker:
     """Inbox, worker thread, per-robot bounded waiting lists and the fair batch picker.
 
-    A subclass defines ``_on_<what>(robot, obj)`` for what it subscribes to (``efe`` puts a
-    :class:`Waiting` with :meth:`wait`), ``_belief_at(robot) -> (gate, step)`` and
-    ``serve(batch)``, which answers a batch with :meth:`answer` / :meth:`refuse`."""
+    A subclass defines ``_on_<what>(robot, obj)`` for what it subscribes to (``efe`` gets the
+    admitted :class:`Waiting`, which it puts with :meth:`wait`), ``_belief_at(robot) -> (gate,
+    step)`` and ``serve(batch)``, which answers a batch with :meth:`answer` / :meth:`refuse`."""
 
     role = "worker"  # in error messages ("EfeRequest: world model failed: ...")
 
     def __init__(self, robots: list[str], max_pending: int, max_batch: int = 1,
-                 max_rollouts: int = 0) -> None:
+                 max_rollouts: int = 0, budget: Budget | None = None) -> None:
         """``max_rollouts``: a pass takes no more requests once their candidates × M × N reach
-        this (0: no such cap); the first request of a pass is always taken."""
+        this (0: no such cap); the first request of a pass is always taken. ``budget``: what a
+        request and a robot's queue may cost (None: only ``max_pending`` bounds them)."""
         self.max_pending, self.max_batch, self.max_rollouts = max_pending, max_batch, max_rollouts
-        self.inbox: queue.Queue = queue.Queue()
+        self.budget = budget
+        self.inbox = Inbox(INBOX_CAPS)
         self.stop = threading.Event()
         self.pending: dict[str, list[Waiting]] = {r: [] for r in robots}
         self._load = dict.fromkeys(robots, 0)  # EFE queries queued or waiting, per robot
+        self._queued = dict.fromkeys(robots, 0)  # their cost in imagined steps
         self._load_lock = threading.Lock()
         self.thread = threading.Thread(target=self._work, name=self.role, daemon=True)
 
     # ------------------------------------------------------------------ callbacks
 
     def enqueue(self, what: str, robot: str):
-        """The Zenoh callback for ``what`` of ``robot``: counts EFE queries against the cap."""
-        def put(item) -> None:
-            if what == "efe":
-                with self._load_lock:
-                    load = self._load[robot]
-                    if load >= self.max_pending:
-                        item.reply_err(f"EfeRequest: refused, {load} EFE queries already wait "
-                                       f"for robot {robot} (cap {self.max_pending})".encode())
-                        return
-                    self._load[robot] = load + 1
-            self.inbox.put((what, robot, item))
+        """The Zenoh callback for ``what`` of ``robot``: EFE queries are admitted (:meth:`admit`),
+        the rest put in the bounded inbox."""
+        if what == "efe":
+            return lambda query: self.admit(robot, query)
+
+        def put(sample) -> None:
+            self.inbox.put(what, robot, sample, len(sample.payload))
         return put
+
+    def admit(self, robot: str, query) -> None:
+        """Decode and price an EFE query now, on the callback's thread, so a refusal is at once
+        even while the worker computes; counted against the robot's caps if admitted."""
+        try:
+            req = protocol.decode(protocol.EfeRequest, transport.payload_bytes(query))
+        except Exception as exc:  # noqa: BLE001 - answered, never left to time out
+            why = str(exc) if isinstance(exc, protocol.ProtocolError) else (
+                f"EfeRequest: {type(exc).__name__}: {str(exc)[:300]}")
+            _reply_err(query, why)
+            return
+        c = cost(req)
+        why = None if self.budget is None else self.budget.refusal(req)
+        if why is None:
+            with self._load_lock:
+                load, queued = self._load[robot], self._queued[robot]
+                if load >= self.max_pending:
+                    why = (f"EfeRequest: refused, {load} EFE queries already wait for robot "
+                           f"{robot} (cap {self.max_pending})")
+                elif self.budget is not None and queued + c > self.budget.queue:
+                    why = (f"EfeRequest: refused, robot {robot} has {queued} imagined steps "
+                           f"queued; this one's {c} would take them past the queue's budget "
+                           f"{self.budget.queue} (what finishes within 2 decisions: "
+                           f"{self.budget.label})")
+                else:
+                    self._load[robot], self._queued[robot] = load + 1, queued + c
+        if why is not None:
+            _reply_err(query, why)
+            return
+        self.inbox.put("efe", robot, Waiting(query, req, cost=c))
 
     def close_worker(self) -> None:
         self.stop.set()
-        self.inbox.put(None)
+        self.inbox.close()
         self.thread.join(timeout=10.0)
 
     # ------------------------------------------------------------------ answers
@@ -133,9 +185,9 @@ class EfeWorker:
     def wait(self, robot: str, waiting: Waiting) -> None:
         self.pending[robot].append(waiting)
 
-    def answer(self, robot: str, query, reply: protocol.Message) -> None:
-        """Reply to ``query`` (a zenoh.Query, or a :class:`Waiting`, which is answered once)."""
-        query = _take(query)
+    def answer(self, robot: str, waiting: Waiting, reply: protocol.Message) -> None:
+        """Reply to an admitted query (answered once)."""
+        query = _take(waiting)
         if query is None:
             return
         try:
@@ -144,45 +196,46 @@ class EfeWorker:
             # caller's get open until its timeout
             query.drop()
         finally:
-            self._done(robot)
+            self._done(robot, waiting)
 
-    def refuse(self, robot: str, query, why: str) -> None:
-        """``reply_err`` to ``query`` (a zenoh.Query, or a :class:`Waiting`, answered once)."""
-        query = _take(query)
+    def refuse(self, robot: str, waiting: Waiting, why: str) -> None:
+        """``reply_err`` to an admitted query (answered once)."""
+        query = _take(waiting)
         if query is None:
             return
         try:
-            query.reply_err(why.encode())
-            query.drop()
-        except Exception:  # noqa: BLE001 - the query may be gone already
-            log.exception("could not answer an EFE query")
+            _reply_err(query, why)
         finally:
-            self._done(robot)
+            self._done(robot, waiting)
 
-    def fail(self, robot: str, query, exc: Exception) -> None:
-        """Answer ``query`` with the exception that befell it (it must not simply time out)."""
-        self.refuse(robot, query, f"EfeRequest: {self.role} failed: {type(exc).__name__}: "
-                                  f"{str(exc)[:300]}")
+    def fail(self, robot: str, waiting: Waiting, exc: Exception) -> None:
+        """Answer ``waiting`` with the exception that befell it (it must not simply time out)."""
+        self.refuse(robot, waiting, f"EfeRequest: {self.role} failed: {type(exc).__name__}: "
+                                    f"{str(exc)[:300]}")
 
-    def _done(self, robot: str) -> None:
+    def _done(self, robot: str, waiting: Waiting) -> None:
         with self._load_lock:
             self._load[robot] -= 1
+            self._queued[robot] -= waiting.cost
 
     # ------------------------------------------------------------------ the loop
+
+    def _next(self, timeout: float = 0.0):
+        try:
+            return self.inbox.get(timeout)
+        except queue.Empty:
+            return ()
 
     def _work(self) -> None:
         busy = False  # requests were ready last pass: more may be, so do not block
         while not self.stop.is_set():
-            try:
-                item = self.inbox.get(timeout=0.0 if busy else 0.1)
-            except queue.Empty:
-                item = ()
-            while item:  # everything that has arrived, so requests that came together batch
+            item = self._next(0.0 if busy else 0.1)
+            # what has arrived by now, so requests that came together batch; no more, so a flood
+            # that keeps coming cannot hold off the pass
+            more = len(self.inbox)
+            while item:
                 self._handle(*item)
-                try:
-                    item = self.inbox.get_nowait()
-                except queue.Empty:
-                    item = ()
+                item, more = (self._next() if more > 0 else ()), more - 1
             if item is None:
                 break
             batch = self.take_ready()
@@ -221,7 +274,10 @@ class EfeWorker:
             keep, head = [], None
             for w in waiting:
                 why = verdict(gate, step, w.request)
-                if why is None and head is None:
+                if why is None and now >= w.deadline:  # its caller has waited long enough
+                    self.refuse(robot, w, f"EfeRequest: waited {now - w.arrived:.1f} s, past "
+                                f"its deadline ({WAIT_S:g} s); not computed")
+                elif why is None and head is None:
                     head = w
                 elif why is None or (why == "wait" and now < w.deadline):
                     keep.append(w)
