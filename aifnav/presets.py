@@ -41,6 +41,9 @@ MONITOR_SLOW_MARGIN = 0.15  # m
 # Zenoh session advertises a link lease of ZENOH_LEASE_MS (keep-alive every lease /
 # ZENOH_KEEP_ALIVE), so a frozen (SIGSTOP) or unplugged peer's liveliness tokens are dropped after
 # ~0.3 s instead of zenoh's default 10 s.
+# A lockstep stack (eval nav, collect own --launch) stops time, not the robot, when a lease
+# lapses; its link lease only detects a dead process, so it can be as long as zenoh's own.
+LOCKSTEP_LEASE_MS = 3000
 HEARTBEAT_S = 0.1
 PLAN_LEASE_S = 0.3
 ZENOH_LEASE_MS = 300

@@ -3,6 +3,7 @@ encoded and decoded with rosbags, against the real bridge service."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 import time
@@ -85,28 +86,43 @@ class FakeTurtleBot:
         self.session.close()
 
 
+@contextlib.contextmanager
+def robot_and_bridge(endpoint, make_bot=None, backend=None, cfg=None):
+    """A router, a stand-in robot (``make_bot(endpoint)``, started; default FakeTurtleBot, whose
+    session needs the router up first), the ros2 bridge on
+    ``backend`` (default Ros2Backend) with ``cfg`` and a user session: (bot, bridge, user), all
+    closed after. The default stand-in has no LiDAR (tests/test_scan.py gives it one), so the
+    default config has the monitor off."""
+    router = zenoh.open(_config(listen=endpoint, mode="router"))
+    if make_bot is None:
+        bot = FakeTurtleBot(endpoint)
+        bot.thread.start()
+    else:
+        bot = make_bot(endpoint)
+    session = zenoh.open(_config(connect=endpoint))
+    bridge = Bridge(session, backend or Ros2Backend(),
+                    cfg or BridgeConfig(backend="ros2", monitor=False)).start()
+    user = zenoh.open(_config(connect=endpoint, mode="client"))
+    try:
+        yield bot, bridge, user
+    finally:
+        bridge.close()
+        for s in (user, session):
+            s.close()
+        bot.close()
+        router.close()
+
+
 @pytest.fixture
 def robot_net(endpoint):
-    router = zenoh.open(_config(listen=endpoint, mode="router"))
-    bot = FakeTurtleBot(endpoint)
-    bot.thread.start()
-    bridge_session = zenoh.open(_config(connect=endpoint))
-    # the stand-in robot has no LiDAR (tests/test_scan.py gives it one): the monitor is off
-    bridge = Bridge(bridge_session, Ros2Backend(),
-                    BridgeConfig(backend="ros2", monitor=False)).start()
-    user = zenoh.open(_config(connect=endpoint, mode="client"))
-    obs = []
-    user.declare_subscriber(protocol.key_obs(), lambda s: obs.append(
-        protocol.decode(protocol.Observation, s.payload.to_bytes())))
-    _ready(bot, user, obs)
-    beats = Heartbeats(user, episode=0)
-    yield bot, bridge, user, obs
-    beats.stop()
-    bridge.close()
-    for s in (user, bridge_session):
-        s.close()
-    bot.close()
-    router.close()
+    with robot_and_bridge(endpoint) as (bot, bridge, user):
+        obs = []
+        user.declare_subscriber(protocol.key_obs(), lambda s: obs.append(
+            protocol.decode(protocol.Observation, s.payload.to_bytes())))
+        _ready(bot, user, obs)
+        beats = Heartbeats(user, episode=0)
+        yield bot, bridge, user, obs
+        beats.stop()
 
 
 def _plan(v, w, steps, dt=0.2, pid="p1"):
@@ -230,13 +246,7 @@ def _first_zero_after(bot, t0):
 
 def test_no_heartbeat_stops_the_robot_within_half_a_second(endpoint):
     """The dead-man on its own: a producer that goes silent (dead, frozen, cut off) stops it."""
-    router = zenoh.open(_config(listen=endpoint, mode="router"))
-    bot = FakeTurtleBot(endpoint)
-    bot.thread.start()
-    session = zenoh.open(_config(connect=endpoint))
-    bridge = Bridge(session, Ros2Backend(), BridgeConfig(backend="ros2", monitor=False)).start()
-    user = zenoh.open(_config(connect=endpoint, mode="client"))
-    try:
+    with robot_and_bridge(endpoint) as (bot, bridge, user):
         _ready(bot, user)
         with Heartbeats(user, episode=0):
             _moving(bot, user, 0.25)
@@ -246,12 +256,6 @@ def test_no_heartbeat_stops_the_robot_within_half_a_second(endpoint):
         _stopped(bot, t_silent)
         assert _first_zero_after(bot, t_silent) < 0.5
         assert bridge.player.lapsed == 1
-    finally:
-        bridge.close()
-        for s in (user, session):
-            s.close()
-        bot.close()
-        router.close()
 
 
 @pytest.mark.parametrize("service", ["worldmodel", "policy"])

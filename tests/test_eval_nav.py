@@ -1,9 +1,11 @@
 """Navigation evaluation bookkeeping: the paper's trial sets, resume, and the table."""
 
+import argparse
 import json
 
 import numpy as np
 
+from aifnav.eval import nav
 from aifnav.eval.nav import load_done, summarize, table_markdown, trial_specs
 from aifnav.method import resolve
 
@@ -98,3 +100,13 @@ def test_each_trial_draws_from_a_seed_of_its_own_seed_case_and_trial():
     assert not {s.seed for s in a} & {s.seed for s in b}
     # not a function of the order: the set resumed after 5 trials gives the same seeds
     assert [s.seed for s in trial_specs("main", 2, seed=0)[5:]] == [s.seed for s in a[5:]]
+
+
+def test_a_launched_lockstep_stack_gets_the_long_lease_by_default():
+    from aifnav import presets
+
+    parser = argparse.ArgumentParser()
+    nav.add_args(parser)
+    args = parser.parse_args([])
+    assert nav.launch_lease_ms(args.lease_ms) == presets.LOCKSTEP_LEASE_MS
+    assert nav.launch_lease_ms(500) == 500  # one asked for is kept

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import Heartbeats, wait_alive
-from test_bridge_ros2 import FakeTurtleBot, _config, _until
+from test_bridge_ros2 import FakeTurtleBot, _until, robot_and_bridge
 
 from aifnav import protocol, ros_msgs, transport
 from aifnav.sim import lidar as L
@@ -319,28 +319,24 @@ class RecordingBackend(Ros2Backend):
 
 @pytest.fixture
 def lidar_net(endpoint):
-    router = zenoh.open(_config(listen=endpoint, mode="router"))
-    bot = ScanningTurtleBot(endpoint)
-    bot.thread.start()
-    bot.scan_thread.start()
-    session = zenoh.open(_config(connect=endpoint))
+    def scanning(ep):
+        bot = ScanningTurtleBot(ep)
+        bot.thread.start()
+        bot.scan_thread.start()
+        return bot
+
     # no dead-man here (test_bridge_ros2 has its tests): on loaded CPUs a lapsed lease would
     # end the plan before the monitor could
-    bridge = Bridge(session, RecordingBackend(), BridgeConfig(backend="ros2", lease_s=None)).start()
-    user = zenoh.open(_config(connect=endpoint, mode="client"))
-    obs: list[protocol.Observation] = []
-    user.declare_subscriber(protocol.key_obs(), lambda s: obs.append(
-        protocol.decode(protocol.Observation, s.payload.to_bytes())))
-    wait_alive(user, protocol.key_alive(protocol.DEFAULT_ROBOT, "bridge", "ros2"))
-    _until(lambda: bridge.backend.latest_scan()[0] is not None, what="a scan at the bridge")
-    beats = Heartbeats(user, episode=0)
-    yield bot, bridge, user, obs
-    beats.stop()
-    bridge.close()
-    for s in (user, session):
-        s.close()
-    bot.close()
-    router.close()
+    cfg = BridgeConfig(backend="ros2", lease_s=None)
+    with robot_and_bridge(endpoint, scanning, RecordingBackend(), cfg) as (bot, bridge, user):
+        obs: list[protocol.Observation] = []
+        user.declare_subscriber(protocol.key_obs(), lambda s: obs.append(
+            protocol.decode(protocol.Observation, s.payload.to_bytes())))
+        wait_alive(user, protocol.key_alive(protocol.DEFAULT_ROBOT, "bridge", "ros2"))
+        _until(lambda: bridge.backend.latest_scan()[0] is not None, what="a scan at the bridge")
+        beats = Heartbeats(user, episode=0)
+        yield bot, bridge, user, obs
+        beats.stop()
 
 
 def _plan(v, steps=25, pid="fwd") -> bytes:

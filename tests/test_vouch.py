@@ -9,15 +9,12 @@ import msgpack
 import numpy as np
 import pytest
 import test_bridge_sim
-import zenoh
 from conftest import Heartbeats
-from test_bridge_ros2 import FakeTurtleBot, _config, _first_zero_after, _moving, _ready, _stopped
+from test_bridge_ros2 import _first_zero_after, _moving, _ready, _stopped, robot_and_bridge
 from test_bridge_sim import FREE, _put, _reset, _state
 
 from aifnav import presets, protocol
 from services.robot_bridge.player import PlanPlayer
-from services.robot_bridge.ros2 import Ros2Backend
-from services.robot_bridge.service import Bridge, BridgeConfig
 
 sim_net = test_bridge_sim.sim_net  # the sim bridge fixture, lockstep and real time
 
@@ -128,13 +125,7 @@ def test_a_plan_over_the_cap_is_refused_naming_the_field(sim_net, caplog):
 
 def test_a_plan_the_heartbeat_does_not_name_stops_the_robot_within_0_3_s(endpoint, caplog):
     """On the robot: cmd_vel at 20 Hz, so the stop reaches the base, not a sim step."""
-    router = zenoh.open(_config(listen=endpoint, mode="router"))
-    bot = FakeTurtleBot(endpoint)
-    bot.thread.start()
-    session = zenoh.open(_config(connect=endpoint))
-    bridge = Bridge(session, Ros2Backend(), BridgeConfig(backend="ros2", monitor=False)).start()
-    user = zenoh.open(_config(connect=endpoint, mode="client"))
-    try:
+    with robot_and_bridge(endpoint) as (bot, bridge, user):
         _ready(bot, user)
         with Heartbeats(user, episode=0, plan_id="p1"):  # the selector's plan is p1
             _moving(bot, user, 0.25)  # p1
@@ -146,12 +137,6 @@ def test_a_plan_the_heartbeat_does_not_name_stops_the_robot_within_0_3_s(endpoin
         assert bridge.player.disowned == 1 and bridge.player.lapsed == 0
         assert any("plan forged dropped" in r.message and "'p1'" in r.message
                    for r in caplog.records)
-    finally:
-        bridge.close()
-        for s in (user, session):
-            s.close()
-        bot.close()
-        router.close()
 
 
 def _until(pred, timeout: float = 5.0, what=lambda: "") -> None:

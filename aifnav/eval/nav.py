@@ -268,6 +268,12 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     transport.add_zenoh_args(parser)
 
 
+def launch_lease_ms(lease_ms: int) -> int:
+    """The link lease of a launched lockstep stack: the robot's default becomes
+    ``presets.LOCKSTEP_LEASE_MS``; a lease given with --lease-ms is kept."""
+    return presets.LOCKSTEP_LEASE_MS if lease_ms == presets.ZENOH_LEASE_MS else lease_ms
+
+
 @contextlib.contextmanager
 def services(args: argparse.Namespace, cfg: MethodConfig, log_dir: Path, launch: bool = True):
     """(client, stack) of the services a run drives: a stack of ``cfg`` this process launches
@@ -277,12 +283,12 @@ def services(args: argparse.Namespace, cfg: MethodConfig, log_dir: Path, launch:
     # SIGTERM unwinds like Ctrl-C, so a launched stack is shut down with us, not orphaned.
     signal.signal(signal.SIGTERM, _interrupt)
     if args.launch and launch:
-        # --lease-ms reaches the launched services too: on a machine loaded past its cores a
-        # starved service drops out of a 300 ms lease and aborts the plan running (lockstep
-        # evaluation needs no dead-man)
-        lease = None if args.lease_ms == presets.ZENOH_LEASE_MS else args.lease_ms
+        # the launched stack is lockstep and needs no dead-man: unless --lease-ms says otherwise,
+        # it and this client advertise presets.LOCKSTEP_LEASE_MS, as a starved service (two
+        # evaluations on 2 cores) dropped out of the robot's 300 ms lease and aborted its plan
+        args.lease_ms = launch_lease_ms(args.lease_ms)
         spec = StackSpec(method=cfg, robot=args.robot, seed=args.seed, models=Path(args.models),
-                         lease_ms=lease, contact=args.contact,
+                         lease_ms=args.lease_ms, contact=args.contact,
                          monitor=getattr(args, "monitor", None))
         stack = Stack(spec, log_dir).start()
         args.connect, args.mode, args.no_multicast_scouting = [stack.endpoint], "client", True
