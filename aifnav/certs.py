@@ -225,7 +225,10 @@ ROLE_CN = {"bridge": "aifnav-bridge", "selector": "aifnav-selector",
 # may not write goal, episode or plans, reset or teleport the bridge, nor ask the world model's
 # EFE or the policy's proposals (computations that cost the robot's planning time).
 
-_ROS_IN = ["oakd/**", "odom", "hazard_detection", "*/oakd/**", "*/odom", "*/hazard_detection"]
+# the robot topics the bridge reads (services/robot_bridge/ros2.py), bare and under a namespace
+_ROS_TOPICS = ["oakd/**", "odom", "hazard_detection", "scan", "kidnap_status", "battery_state",
+               "dock_status", "tf", "tf_static"]
+_ROS_IN = _ROS_TOPICS + [f"*/{t}" for t in _ROS_TOPICS]
 # key group → (key expressions, writers, readers) for publications
 PUBLISH: dict[str, tuple[list[str], tuple[str, ...], tuple[str, ...]]] = {
     "obs": (["aif/*/obs"], ("bridge",), ("selector", "worldmodel", "operator", "viewer")),
@@ -235,6 +238,8 @@ PUBLISH: dict[str, tuple[list[str], tuple[str, ...], tuple[str, ...]]] = {
     "episode": (["aif/*/episode"], ("operator",), ("bridge", "selector", "worldmodel")),
     "cmd_vel": (["cmd_vel", "*/cmd_vel"], ("bridge",), ("robot",)),
     "robot_topics": (_ROS_IN, ("robot",), ("bridge",)),
+    # the robot's own /tf and /tf_static, relayed by the bridge for the view
+    "tf": (["aif/*/tf"], ("bridge",), ("operator", "viewer")),
 }
 # key group → (key expressions, who answers, who asks) for queries
 QUERY: dict[str, tuple[list[str], tuple[str, ...], tuple[str, ...]]] = {
@@ -244,6 +249,17 @@ QUERY: dict[str, tuple[list[str], tuple[str, ...], tuple[str, ...]]] = {
     "efe": (["aif/*/worldmodel/efe"], ("worldmodel",), ("selector", "policy")),
     "report": (["aif/*/selector/plan"], ("selector",), ("operator", "viewer")),
     "bridge": (["aif/*/bridge/reset", "aif/*/bridge/state"], ("bridge",), ("operator",)),
+    # zenoh-bridge-ros2dds's admin space, read only (no put is granted on it): the bridge asks
+    # which type the robot's cmd_vel subscriber takes (aifnav.ros_graph), the operator's
+    # `aifnav doctor` every route. Default deny drops these queries at the router's ingress
+    # like any other (measured: tests/test_tf_relay.py), so without this the bridge falls
+    # back to its --stamped guess and the doctor sees no ros2dds graph.
+    "ros2_admin": (["@/*/ros2/**"], ("robot",), ("bridge", "operator")),
+    # what zenoh-bridge-ros2dds latched for TRANSIENT_LOCAL topics (/tf_static): its
+    # PublicationCache's queryable (services/robot_bridge/ros_link.py, LATCHED), whose replies
+    # carry the topic's own key
+    "ros2_latched": (["@ros2_pub_cache/*/tf_static", "@ros2_pub_cache/*/*/tf_static",
+                      "tf_static", "*/tf_static"], ("robot",), ("bridge",)),
 }
 # role → the service name of its presence token (aif/<robot>/alive/<name>/<kind>); the view's
 # is watched by no service (protocol.Alive names the ones it watches), so it moves nothing
@@ -303,10 +319,13 @@ def acl_config() -> dict:
 
 def robot_acl_config() -> dict:
     """The robot's own router (its zenoh-bridge-ros2dds): default deny, and the bridge alone may
-    command it and read its topics (its own ROS side is local, under no ACL)."""
+    command it, read its topics and ask its admin space and latched topics (its own ROS side is
+    local, under no ACL). ``aifnav doctor`` against this router runs as the bridge
+    (``--config tls-bridge-robot.json5``): the operator's CN is not one it names."""
     full = acl_config()
     policy = next(p for p in full["policies"] if p["subjects"] == ["bridge"])
-    keep = [r for r in policy["rules"] if r.startswith(("cmd_vel-", "robot_topics-"))]
+    keep = [r for r in policy["rules"] if r.startswith(("cmd_vel-", "robot_topics-",
+                                                         "ros2_admin-", "ros2_latched-"))]
     return {"enabled": True, "default_permission": "deny",
             "rules": [r for r in full["rules"] if r["id"] in keep],
             "subjects": [s for s in full["subjects"] if s["id"] == "bridge"],

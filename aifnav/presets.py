@@ -68,6 +68,13 @@ EPISODE_REANNOUNCE_S = 1.0
 # most 1000 steps x 0.2 s = 200 s) and the way back to the dock; --min-goal-charge overrides it.
 MIN_GOAL_CHARGE = 0.15
 MIN_GOAL_CHARGE_REARM = 0.05
+# The robot's own /tf_static (issue 25) is re-sent on aif/<robot>/tf this often, besides at
+# once when it changes. ROS latches it (transient-local) for late subscribers; over Zenoh a
+# queryable would reach a late *view*, but not a Foxglove app that connects to that view later
+# (its WebSocket server replays nothing) nor a recording read from its middle or cut short by a
+# crash (flushed every 1 s): a periodic re-send reaches all three within this, for a few
+# hundred bytes a second.
+TF_STATIC_EVERY_S = 1.0
 
 C = TypeVar("C", bound=BaseModel)
 

@@ -58,6 +58,13 @@ MAX_SCAN_RANGE = 100.0  # m, a scan's range_max (the A1M8: 12 m)
 MAX_IMAGINED_FRAMES = 16
 MAX_IMAGINED_TOTAL = 1024  # 64 candidates × 16 frames
 MAX_IMAGINED_BYTES = 2 << 20
+# the robot's own transform tree (/tf, /tf_static, issue 25): transforms in one message (a
+# TurtleBot 4's whole tree is ~30 frames; tf2 itself has no cap) and a frame id's characters
+MAX_TF_TRANSFORMS = 256
+MAX_FRAME_ID_CHARS = 128
+# a rotation whose quaternion norm is this far from 1 is refused, not normalised (a ROS driver's
+# float32 rounding is ~1e-7; anything farther is a bug, not rounding)
+TF_QUAT_NORM_TOL = 1e-3
 
 
 class ProtocolError(ValueError):
@@ -121,6 +128,11 @@ def key_heartbeat(robot: str = DEFAULT_ROBOT) -> str:
     return f"{prefix(robot)}/selector/heartbeat"
 
 
+def key_tf(robot: str = DEFAULT_ROBOT) -> str:
+    """The robot's own /tf and /tf_static, relayed by the bridge (:class:`TfMessage`)."""
+    return f"{prefix(robot)}/tf"
+
+
 def key_alive(robot: str = DEFAULT_ROBOT, service: str = "*", kind: str = "*") -> str:
     """Liveliness token of one service (``aif/<robot>/alive/<service>/<kind>``); '*' matches any."""
     return f"{prefix(robot)}/alive/{service}/{kind}"
@@ -174,6 +186,9 @@ ROS_SCAN = "scan"
 ROS_KIDNAP = "kidnap_status"
 ROS_BATTERY = "battery_state"
 ROS_DOCK = "dock_status"
+# the robot's transform tree (tf2_msgs/TFMessage): /tf_static is transient-local
+ROS_TF = "tf"
+ROS_TF_STATIC = "tf_static"
 
 
 def ros_key(topic: str, namespace: str = "") -> str:
@@ -443,6 +458,47 @@ class Dock(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     visible: bool = False
     docked: bool = False
+    stamp: float = 0.0
+
+
+class Transform(BaseModel):
+    """One edge of the robot's transform tree, as ``geometry_msgs/TransformStamped`` holds it:
+    ``child`` in ``parent``, ``translation`` (x, y, z) m, ``rotation`` a unit quaternion
+    (x, y, z, w), ``stamp`` its header's (s). Frame ids without tf2's leading '/'."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    parent: str = Field(min_length=1, max_length=MAX_FRAME_ID_CHARS)
+    child: str = Field(min_length=1, max_length=MAX_FRAME_ID_CHARS)
+    translation: tuple[float, float, float]
+    rotation: tuple[float, float, float, float]
+    stamp: float = 0.0
+
+    @field_validator("rotation")
+    @classmethod
+    def _unit(cls, q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        norm = sum(c * c for c in q) ** 0.5
+        if abs(norm - 1.0) > TF_QUAT_NORM_TOL:
+            raise ValueError(f"must be a unit quaternion (x, y, z, w), got {q} of norm {norm:.6g}")
+        return q
+
+    @model_validator(mode="after")
+    def _edge(self) -> Transform:
+        if self.parent == self.child:
+            raise ValueError(f"parent and child must differ, got {self.parent!r} for both")
+        return self
+
+
+class TfMessage(Message):
+    """``aif/<robot>/tf``: the robot's own ``/tf`` (``static`` False: the latest transform of
+    each edge since the last message, sent at most at the observation rate) or ``/tf_static``
+    (True: the whole static tree, sent when it changes and again every
+    ``presets.TF_STATIC_EVERY_S``, so a view or recording started later has it within that).
+    ``stamp``: when the bridge sent it (its clock, as ``Observation.stamp``)."""
+
+    kind: ClassVar[str] = "tf"
+    robot: str = Field(default=DEFAULT_ROBOT, max_length=MAX_ID_CHARS)
+    static: bool = False
+    transforms: list[Transform] = Field(max_length=MAX_TF_TRANSFORMS)
     stamp: float = 0.0
 
 
@@ -786,6 +842,10 @@ class BridgeState(Message):
     kidnaps: int = 0
     battery: Battery | None = None
     dock: Dock | None = None
+    # plans dropped with the robot stopped since the bridge started, by cause: "lapsed" (the
+    # dead-man: no heartbeat for the lease), "gone" (a producer's presence token lost),
+    # "disowned" (the selector's heartbeat names another plan)
+    safety_stops: dict[str, int] = Field(default_factory=dict)
     stamp: float = 0.0
 
     def model_post_init(self, __context: Any) -> None:

@@ -167,6 +167,11 @@ COMMAND_QOS = Qos(depth=10)
 # rmw_qos_profile_sensor_data (KEEP_LAST 5, BEST_EFFORT): what camera, odom and hazard
 # subscribers on a TurtleBot 4 use
 SENSOR_QOS = Qos(reliability=BEST_EFFORT, depth=5)
+# tf2_ros's listeners (qos.hpp): DynamicListenerQoS for /tf (KEEP_LAST 100, RELIABLE, VOLATILE),
+# StaticListenerQoS for /tf_static (the same, TRANSIENT_LOCAL: the robot's static broadcasters
+# latch their tree for subscribers that come later)
+TF_QOS = Qos(depth=100)
+TF_STATIC_QOS = Qos(durability=TRANSIENT_LOCAL, depth=100)
 
 
 # --------------------------------------------------------------------------- liveliness tokens

@@ -26,7 +26,15 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from aifnav.image import resize
-from aifnav.protocol import Battery, Dock, ProtocolError, Scan
+from aifnav.protocol import (
+    MAX_FRAME_ID_CHARS,
+    MAX_TF_TRANSFORMS,
+    Battery,
+    Dock,
+    ProtocolError,
+    Scan,
+    Transform,
+)
 
 DISTROS: dict[str, Stores] = {"humble": Stores.ROS2_HUMBLE, "jazzy": Stores.ROS2_JAZZY}
 DEFAULT_DISTRO = "humble"
@@ -42,6 +50,7 @@ HAZARD_DETECTION_VECTOR = "irobot_create_msgs/msg/HazardDetectionVector"
 KIDNAP_STATUS = "irobot_create_msgs/msg/KidnapStatus"
 DOCK_STATUS = "irobot_create_msgs/msg/DockStatus"
 BATTERY_STATE = "sensor_msgs/msg/BatteryState"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 
 # HazardDetection.type values (irobot_create_msgs/msg/HazardDetection.msg)
 BACKUP_LIMIT = 0
@@ -506,3 +515,71 @@ def decode_scan_in_base(data: bytes, mount: tuple[float, float, float],
                     origin=(x, y), stamp=d["stamp"])
     except ValueError as exc:  # pydantic's ValidationError is one
         raise ProtocolError(f"{LASER_SCAN}: {exc}") from exc
+
+
+# --------------------------------------------------------------------------- transforms
+
+# a rotation is normalised when its quaternion's norm is within this of 1 (float32 drivers,
+# launch files with 0.7071), refused farther: tf2 itself drops denormalised quaternions
+TF_NORM_SLACK = 0.1
+
+
+def encode_tf(transforms: Iterable[tuple], stamp: float | None = None,
+              distro: str = DEFAULT_DISTRO) -> bytes:
+    """(parent, child, (x, y, z), (qx, qy, qz, qw)) edges → ``tf2_msgs/msg/TFMessage`` CDR, each
+    stamped ``stamp`` (None: now). No checks: a stand-in robot may send what a broken one would."""
+    t = typestore(distro).types
+    edges = []
+    for parent, child, (x, y, z), (qx, qy, qz, qw) in transforms:
+        edges.append(t["geometry_msgs/msg/TransformStamped"](
+            header=_header(stamp, parent, distro), child_frame_id=child,
+            transform=t["geometry_msgs/msg/Transform"](
+                translation=t["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=float(z)),
+                rotation=t["geometry_msgs/msg/Quaternion"](x=float(qx), y=float(qy), z=float(qz),
+                                                           w=float(qw)))))
+    return _encode(t[TF_MESSAGE](transforms=edges), TF_MESSAGE, distro)
+
+
+def _frame_id(field: str, value: str) -> str:
+    frame = str(value).lstrip("/")  # tf2 strips a leading '/' too
+    if not frame or len(frame) > MAX_FRAME_ID_CHARS or not frame.isprintable():
+        raise ProtocolError(f"{TF_MESSAGE}.{field} must be 1 to {MAX_FRAME_ID_CHARS} printable "
+                            f"characters, got {len(frame)}: {frame[:40]!r}")
+    return frame
+
+
+def decode_tf(data: bytes, distro: str = DEFAULT_DISTRO) -> list[Transform]:
+    """``tf2_msgs/msg/TFMessage`` CDR (``/tf`` or ``/tf_static``) → its edges as
+    :class:`aifnav.protocol.Transform`, quaternions normalised.
+
+    Refused whole, with a ProtocolError naming the field and the value (nothing of a bad message
+    is kept): more than ``MAX_TF_TRANSFORMS`` transforms, a frame id empty, longer than
+    ``MAX_FRAME_ID_CHARS`` or unprintable, a child that is its own parent, a translation or
+    rotation not finite, a quaternion whose norm is farther than ``TF_NORM_SLACK`` from 1."""
+    msg = _decode(data, TF_MESSAGE, distro)
+    if len(msg.transforms) > MAX_TF_TRANSFORMS:
+        raise ProtocolError(f"{TF_MESSAGE}.transforms: {len(msg.transforms)} transforms exceeds "
+                            f"the cap {MAX_TF_TRANSFORMS}")
+    out = []
+    for i, ts in enumerate(msg.transforms):
+        at = f"transforms[{i}]"
+        parent = _frame_id(f"{at}.header.frame_id", ts.header.frame_id)
+        child = _frame_id(f"{at}.child_frame_id", ts.child_frame_id)
+        if child == parent:
+            raise ProtocolError(f"{TF_MESSAGE}.{at}.child_frame_id must differ from its "
+                                f"header.frame_id, got {child!r} for both")
+        p, q = ts.transform.translation, ts.transform.rotation
+        xyz, quat = (float(p.x), float(p.y), float(p.z)), (float(q.x), float(q.y), float(q.z),
+                                                            float(q.w))
+        if not all(math.isfinite(v) for v in xyz):
+            raise ProtocolError(f"{TF_MESSAGE}.{at}.transform.translation must be finite, "
+                                f"got {xyz}")
+        norm = math.sqrt(sum(v * v for v in quat)) if all(map(math.isfinite, quat)) else math.nan
+        if not abs(norm - 1.0) <= TF_NORM_SLACK:  # NaN fails too
+            raise ProtocolError(f"{TF_MESSAGE}.{at}.transform.rotation must be a unit "
+                                f"quaternion (norm within {TF_NORM_SLACK} of 1), got {quat} of "
+                                f"norm {norm:.6g}")
+        out.append(Transform(parent=parent, child=child, translation=xyz,
+                             rotation=tuple(v / norm for v in quat),
+                             stamp=from_time(ts.header.stamp)))
+    return out

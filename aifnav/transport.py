@@ -11,6 +11,7 @@ import json
 import logging
 import signal
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
@@ -221,12 +222,21 @@ def request(session: zenoh.Session, key: str, message, reply_cls, timeout: float
     """
     # No consolidation: the default holds replies back until the query completes, i.e. until
     # the timeout when a single queryable answers.
+    t0 = time.monotonic()
     replies = session.get(key, payload=message.encode(), timeout=timeout,
                           consolidation=zenoh.ConsolidationMode.NONE)
     for reply in replies:
         if reply.ok is not None:
             return protocol.decode(reply_cls, reply.ok.payload.to_bytes())
-        raise RemoteError(f"{key}: {reply.err.payload.to_bytes().decode('utf-8', 'replace')}")
+        why = reply.err.payload.to_bytes().decode("utf-8", "replace")
+        if why == "Timeout" and time.monotonic() - t0 >= 0.9 * timeout:
+            break  # zenoh's own timeout comes as an error reply: it is no service's answer
+        raise RemoteError(f"{key}: {why}")
+    waited = time.monotonic() - t0
+    if waited < 0.9 * timeout:  # finalised early: nobody answers, or the answerer or link went
+        raise TimeoutError(f"{key}: no reply; the query ended after {waited:.1f} s of its "
+                           f"{timeout:.1f} s (no service answers it, or the one that did went "
+                           f"away or its link dropped)")
     raise TimeoutError(f"{key}: no reply within {timeout:.1f} s")
 
 

@@ -1,6 +1,7 @@
 """The fault suite (issue 10): how fast the robot is at zero, and plans come again, per fault.
 
     sudo python benchmarks/faults.py [--trials 3] [--faults selector:kill,link ...] [--out DIR]
+                                     [--busy 10]
 
 Two network namespaces joined by a veth pair stand for the two hosts: the robot host (router,
 bridge with the ros2 backend, and a stand-in TurtleBot 4: the MuJoCo room driven by the cmd_vel
@@ -17,6 +18,9 @@ SIGCONT after ``--hold`` s) of every service and of the router, and the link cut
   the robot's base timeout, ``BASE_TIMEOUT_S`` after the last command);
 - plans again: the service back (its "up" log line after a restart, SIGCONT, link up) → first
   non-zero cmd_vel of a new plan (not counting the service's own start-up).
+
+``--busy K`` runs K busy processes (``while True: pass``) beside everything, for the same
+measures on a loaded machine (issue 23: load ≥ 10); each trial records the load average.
 
 ``python benchmarks/faults.py robot ...`` is the stand-in robot (started by the suite).
 """
@@ -36,6 +40,8 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+
+from idle import busy_loop
 
 from aifnav.method import resolve
 
@@ -278,7 +284,7 @@ def trial(suite: Suite, fault: str, hold: float) -> dict:
     rows = suite.cmds(t0 - 1)
     zero = stopped_after(rows, t0)
     again = first(rows, lambda v, w: bool(v or w), back)
-    return {"fault": fault, "zero_s": zero, "again_s": again}
+    return {"fault": fault, "zero_s": zero, "again_s": again, "load": os.getloadavg()[0]}
 
 
 def table(results: list[dict]) -> str:
@@ -288,14 +294,15 @@ def table(results: list[dict]) -> str:
             return "never"
         return f"{min(xs):.2f} / {statistics.median(xs):.2f} / {max(xs):.2f}"
 
-    lines = ["| fault | robot at zero after (min / median / max s) | plans again after |",
-             "|---|---|---|"]
+    lines = ["| fault | robot at zero after (min / median / max s) | plans again after | "
+             "load average (1 min) |", "|---|---|---|---|"]
     for fault in dict.fromkeys(r["fault"] for r in results):
         rs = [r for r in results if r["fault"] == fault]
         missing = sum(r["again_s"] is None for r in rs)
         lines.append(f"| {fault} | {mmm([r['zero_s'] for r in rs])} | "
                      f"{mmm([r['again_s'] for r in rs])}"
-                     f"{f' ({missing} of {len(rs)} never)' if missing else ''} |")
+                     f"{f' ({missing} of {len(rs)} never)' if missing else ''} | "
+                     f"{mmm([r.get('load') for r in rs])} |")
     return "\n".join(lines)
 
 
@@ -316,6 +323,7 @@ def main_suite(args) -> int:
         faults = [f for f in faults if f != "link"]
     suite = Suite(run, args)
     results = []
+    busy = [busy_loop() for _ in range(args.busy)]
     try:
         suite.start("router")
         suite.start("robot")
@@ -330,6 +338,8 @@ def main_suite(args) -> int:
                 print(f"{fault:18s} trial {k + 1}: zero {r['zero_s']}, again {r['again_s']}",
                       flush=True)
     finally:
+        for b in busy:
+            b.terminate()
         suite.close()
         if args.netns:
             netns_down()
@@ -400,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--candidates", type=int, default=8)
     p.add_argument("--goal", type=int, default=5, help="goal pattern")
     p.add_argument("--out", default=None)
+    p.add_argument("--busy", type=int, default=0, help="busy processes beside the suite (load)")
     args = p.parse_args(argv)
     if args.netns and os.geteuid() != 0:
         print("network namespaces need root; use --loopback")

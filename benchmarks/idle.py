@@ -53,9 +53,10 @@ LOADS = ("idle", "busy")
 
 
 def drive(client: Client, spec: TrialSpec, max_steps: int, poll_s: float = 0.25,
-          timeout: float = 10.0) -> tuple[bool, dict[int, dict]]:
+          timeout: float = 10.0, deadline: float = float("inf")) -> tuple[bool, dict[int, dict]]:
     """``run_trial``'s episode, tolerant of slow replies on a machine this loaded: the episode
-    runs until the goal area is entered or ``max_steps`` pass; returns (success, timings by n)."""
+    runs until the goal area is entered, ``max_steps`` pass or the clock (monotonic) reaches
+    ``deadline``; returns (success, timings by n)."""
     in_goal = in_goal_fn(spec)
     goal = render_goal(spec.goal)
     client.reset_episode(spec.episode)
@@ -80,7 +81,7 @@ def drive(client: Client, spec: TrialSpec, max_steps: int, poll_s: float = 0.25,
         if any(r[0] <= max_steps and in_goal(tuple(r[1:])) for r in rows):
             success = True
             break
-        if state.step >= max_steps:
+        if state.step >= max_steps or time.monotonic() >= deadline:
             break
     client.reset_episode(spec.episode + 1)  # stops the robot: the plan belongs to the old episode
     return success, reports

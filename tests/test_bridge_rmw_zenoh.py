@@ -228,9 +228,15 @@ def test_the_robot_graph_sees_the_bridge_node_and_its_endpoints(net):
         "%battery_state": ["sensor_msgs::msg::dds_::BatteryState_",
                            rihs(ros_msgs.BATTERY_STATE)],
         "%dock_status": ["irobot_create_msgs::msg::dds_::DockStatus_",
-                         rihs(ros_msgs.DOCK_STATUS)]}
-    # every robot topic is subscribed with the sensor-data QoS (KEEP_LAST 5, BEST_EFFORT)
-    assert {t[12] for t in by_kind["MS"]} == {rmw_zenoh.SENSOR_QOS.keyexpr()}
+                         rihs(ros_msgs.DOCK_STATUS)],
+        "%tf": ["tf2_msgs::msg::dds_::TFMessage_", rihs(ros_msgs.TF_MESSAGE)],
+        "%tf_static": ["tf2_msgs::msg::dds_::TFMessage_", rihs(ros_msgs.TF_MESSAGE)]}
+    # every sensor topic is subscribed with the sensor-data QoS (KEEP_LAST 5, BEST_EFFORT), the
+    # tree as tf2's listeners subscribe it (KEEP_LAST 100, RELIABLE; /tf_static TRANSIENT_LOCAL)
+    qos = {t[9]: t[12] for t in by_kind["MS"]}
+    assert (qos.pop("%tf"), qos.pop("%tf_static")) == (rmw_zenoh.TF_QOS.keyexpr(),
+                                                       rmw_zenoh.TF_STATIC_QOS.keyexpr())
+    assert set(qos.values()) == {rmw_zenoh.SENSOR_QOS.keyexpr()}
     ids = [int(t[4]) for t in tokens]
     assert len(set(ids)) == len(ids)  # one entity id each within the node
 

@@ -60,6 +60,26 @@ def test_request_reply_error_and_timeout(zenoh_pair):
         assert time.monotonic() - t0 < 3.0
 
 
+def test_a_query_dropped_unanswered_says_so_rather_than_a_timeout(zenoh_pair):
+    """A query finalised with no reply (its answerer dropped it, went away, or a link lapsed)
+    is not reported as the full timeout it never waited (issue 23, item 4)."""
+    a, b, _ = zenoh_pair
+    qbl = a.declare_queryable("aif/t/drop", lambda q: q.drop())
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError, match=r"ended after \d+\.\d s of its 30\.0 s"):
+        transport.request(b, "aif/t/drop", protocol.Ask(), protocol.Episode, 30.0)
+    assert time.monotonic() - t0 < 5.0
+    qbl.undeclare()
+    held = []  # a service that holds its query and never answers: the whole timeout passes
+    slow = a.declare_queryable("aif/t/slow", held.append)
+    time.sleep(0.3)
+    with pytest.raises(TimeoutError, match=r"no reply within 0\.5 s"):
+        transport.request(b, "aif/t/slow", protocol.Ask(), protocol.Episode, 0.5)
+    slow.undeclare()
+    held.clear()
+
+
 def test_python_router_relays_between_clients(endpoint):
     """`aifnav router` in its own process joins two clients that know only the router."""
     proc = subprocess.Popen([sys.executable, "-m", "aifnav.cli", "router", "--listen", endpoint,

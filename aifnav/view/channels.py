@@ -7,7 +7,9 @@ the same channels:
 
 - ``/camera/image/compressed`` (``foxglove.CompressedImage``): the camera frame, JPEG/PNG as sent;
 - ``/goal/image/compressed`` (``foxglove.CompressedImage``): the goal image o_g;
-- ``/tf`` (``foxglove.FrameTransforms``): ``odom`` → ``base_link`` from the odometry;
+- ``/tf`` (``foxglove.FrameTransforms``): the robot's own tree where it sends one (``tf``: its
+  /tf and /tf_static, relayed by the bridge), else ``odom`` → ``base_link`` from the odometry;
+  the robot's ``odom`` → ``base_link``, when its tree has one, wins (none is derived then);
 - ``/robot/pose`` (``foxglove.PoseInFrame``) and ``/robot/path`` (``foxglove.PosesInFrame``):
   the robot's pose and its path this episode, in ``odom``;
 - ``/plan/scene`` (``foxglove.SceneUpdate``): the candidates and the chosen plan as lines in
@@ -41,6 +43,7 @@ import json
 import logging
 import math
 import threading
+import time
 from collections import OrderedDict
 from pathlib import Path
 
@@ -100,6 +103,10 @@ TOPICS = {
 }
 # a recording is flushed this often: what a crash loses (issue 23, item 11)
 FLUSH_S = 1.0
+# the robot's own odom → base_link (its /tf) is fresh this long: meanwhile the view derives
+# none from odometry, so the 3D panel is not given two conflicting ones (a robot that stops
+# sending it gets the derived one back after this)
+ROBOT_TF_HOLD_S = 2.0
 
 EFE_SCHEMA = {
     "title": "aifnav.PlanEfe",
@@ -271,6 +278,7 @@ class View:
             name=STATUS_SCHEMA["title"], encoding="jsonschema",
             data=json.dumps(STATUS_SCHEMA).encode()), message_encoding="json", context=ctx)
         self._zones = zones or MonitorZones()
+        self._robot_odom_at = float("-inf")  # monotonic: the robot's own odom → base_link
         self._lock = threading.Lock()
         self._episode: int | None = None
         self._path: list[tuple[float, float, float]] = []
@@ -281,6 +289,7 @@ class View:
         self._writers: list = []
         self._flushers: list[_Flusher] = []
         self.counts = dict.fromkeys(TOPICS, 0)
+        self.counts["robot_tf"] = 0  # of counts["tf"], the robot's own (on_tf)
 
     # ------------------------------------------------------------------ sinks
 
@@ -335,9 +344,12 @@ class View:
             self.camera.log(CompressedImage(timestamp=t, frame_id=CAMERA_FRAME,
                                             data=obs.image.data, format=obs.image.encoding),
                             log_time=ns)
-            self.tf.log(FrameTransforms(transforms=[FrameTransform(
-                timestamp=t, parent_frame_id=FIXED_FRAME, child_frame_id=ROBOT_FRAME,
-                translation=Vector3(x=x, y=y, z=0.0), rotation=_yaw_quat(yaw))]), log_time=ns)
+            if time.monotonic() - self._robot_odom_at > ROBOT_TF_HOLD_S:  # no robot tree: ours
+                self.tf.log(FrameTransforms(transforms=[FrameTransform(
+                    timestamp=t, parent_frame_id=FIXED_FRAME, child_frame_id=ROBOT_FRAME,
+                    translation=Vector3(x=x, y=y, z=0.0), rotation=_yaw_quat(yaw))]),
+                    log_time=ns)
+                self.counts["tf"] += 1
             self.pose.log(PoseInFrame(timestamp=t, frame_id=FIXED_FRAME, pose=_pose(x, y, yaw)),
                           log_time=ns)
             if path is not None:
@@ -349,7 +361,7 @@ class View:
                 self.counts["path"] += 1
                 self.counts["model"] += 1
             self.status.log(status_row(obs), log_time=ns)
-            for k in ("camera", "tf", "pose", "status"):
+            for k in ("camera", "pose", "status"):
                 self.counts[k] += 1
             if obs.scan is not None:
                 self.scan.log(laser_scan(obs.scan, t, ROBOT_FRAME), log_time=ns)
@@ -360,6 +372,26 @@ class View:
                 self.zones.log(monitor_zones(obs.monitor, t, ROBOT_FRAME, self._zones),
                                log_time=ns)
                 self.counts["zones"] += 1
+
+    def on_tf(self, msg: protocol.TfMessage) -> None:
+        """The robot's own transforms (/tf, or its whole /tf_static tree) on ``/tf``, each at
+        its own stamp; its ``odom`` → ``base_link`` stops the one derived from odometry."""
+        edges = [FrameTransform(timestamp=stamp_of(e.stamp), parent_frame_id=e.parent,
+                                child_frame_id=e.child,
+                                translation=Vector3(x=e.translation[0], y=e.translation[1],
+                                                    z=e.translation[2]),
+                                rotation=Quaternion(x=e.rotation[0], y=e.rotation[1],
+                                                    z=e.rotation[2], w=e.rotation[3]))
+                 for e in msg.transforms]
+        if not edges:
+            return
+        with self._lock:
+            if any((e.parent, e.child) == (FIXED_FRAME, ROBOT_FRAME) for e in msg.transforms):
+                self._robot_odom_at = time.monotonic()
+            self.tf.log(FrameTransforms(transforms=edges),
+                        log_time=_ns(msg.stamp) if msg.stamp > 0 else None)
+            self.counts["tf"] += 1
+            self.counts["robot_tf"] += 1
 
     def on_goal(self, goal: protocol.Goal) -> None:
         with self._lock:

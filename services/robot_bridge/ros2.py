@@ -22,7 +22,9 @@ log = logging.getLogger(__name__)
 
 class Ros2Backend:
     """Latest camera frame, odometry, bump onsets and LiDAR scan from the robot, and the Create 3
-    base's kidnap, battery and dock status; Twist payloads to it.
+    base's kidnap, battery and dock status; the robot's own transform tree (``/tf``: the latest
+    transform of each edge since :meth:`take_tf`; ``/tf_static``: the whole static tree, kept);
+    Twist payloads to it.
 
     A ``backend.StreamingBackend``: the robot runs on its own clock."""
 
@@ -56,6 +58,12 @@ class Ros2Backend:
         self.kidnapped = False
         self.battery: protocol.Battery | None = None
         self.dock: protocol.Dock | None = None
+        # the robot's tree (issue 25), by (parent, child): /tf since the last take_tf, and
+        # /tf_static as tf2's static buffer keeps it (every edge ever latched, the latest wins);
+        # each at most MAX_TF_TRANSFORMS edges, so one TfMessage always carries it
+        self._tf: dict[tuple[str, str], protocol.Transform] = {}
+        self._tf_static: dict[tuple[str, str], protocol.Transform] = {}
+        self._tf_static_changed = False
 
     # ---- robot → bridge (handlers for subscribers; each raises ProtocolError on bad bytes)
 
@@ -63,7 +71,8 @@ class Ros2Backend:
         return {self.image_topic: self.on_image, protocol.ROS_ODOM: self.on_odom,
                 protocol.ROS_HAZARD: self.on_hazard, protocol.ROS_SCAN: self.on_scan,
                 protocol.ROS_KIDNAP: self.on_kidnap, protocol.ROS_BATTERY: self.on_battery,
-                protocol.ROS_DOCK: self.on_dock}
+                protocol.ROS_DOCK: self.on_dock, protocol.ROS_TF: self.on_tf,
+                protocol.ROS_TF_STATIC: self.on_tf_static}
 
     def topic_types(self) -> dict[str, str]:
         """ROS type of each topic in :meth:`subscriptions` (``pkg/msg/Name``)."""
@@ -72,7 +81,8 @@ class Ros2Backend:
                 protocol.ROS_HAZARD: ros_msgs.HAZARD_DETECTION_VECTOR,
                 protocol.ROS_SCAN: ros_msgs.LASER_SCAN, protocol.ROS_KIDNAP: ros_msgs.KIDNAP_STATUS,
                 protocol.ROS_BATTERY: ros_msgs.BATTERY_STATE,
-                protocol.ROS_DOCK: ros_msgs.DOCK_STATUS}
+                protocol.ROS_DOCK: ros_msgs.DOCK_STATUS, protocol.ROS_TF: ros_msgs.TF_MESSAGE,
+                protocol.ROS_TF_STATIC: ros_msgs.TF_MESSAGE}
 
     @property
     def cmd_type(self) -> str:
@@ -130,6 +140,42 @@ class Ros2Backend:
 
     def on_dock(self, payload: bytes) -> None:
         self.dock = ros_msgs.decode_dock(payload, distro=self.distro)
+
+    def on_tf(self, payload: bytes) -> None:
+        """``/tf``: each edge's latest transform, until :meth:`take_tf` (a bad message, or one
+        that would hold more edges than a message may carry, changes nothing)."""
+        self._keep(self._tf, ros_msgs.decode_tf(payload, distro=self.distro), "/tf")
+
+    def on_tf_static(self, payload: bytes) -> None:
+        """``/tf_static``: its edges join the static tree (a publisher latches only its own)."""
+        edges = ros_msgs.decode_tf(payload, distro=self.distro)
+        with self._lock:
+            before = dict(self._tf_static)
+        self._keep(self._tf_static, edges, "/tf_static")
+        with self._lock:
+            self._tf_static_changed |= self._tf_static != before
+
+    def _keep(self, tree: dict, edges: list[protocol.Transform], topic: str) -> None:
+        with self._lock:
+            new = {(e.parent, e.child) for e in edges} - tree.keys()
+            if len(tree) + len(new) > protocol.MAX_TF_TRANSFORMS:
+                raise protocol.ProtocolError(
+                    f"{topic}: {len(tree) + len(new)} edges exceeds the cap "
+                    f"{protocol.MAX_TF_TRANSFORMS} (new: {sorted(new)[:3]}...)")
+            for e in edges:
+                tree[e.parent, e.child] = e
+
+    def take_tf(self) -> list[protocol.Transform]:
+        """The latest ``/tf`` transform of each edge heard since the last call."""
+        with self._lock:
+            edges, self._tf = list(self._tf.values()), {}
+        return edges
+
+    def static_tf(self) -> tuple[list[protocol.Transform], bool]:
+        """(the whole ``/tf_static`` tree, whether it changed since the last call)."""
+        with self._lock:
+            changed, self._tf_static_changed = self._tf_static_changed, False
+            return list(self._tf_static.values()), changed
 
     def latest_scan(self) -> tuple[protocol.Scan | None, float]:
         """(the latest scan or None, its age in s from its receipt)."""

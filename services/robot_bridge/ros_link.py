@@ -32,6 +32,7 @@ import time
 from collections.abc import Callable, Iterable
 
 import zenoh
+import zenoh.ext
 
 from aifnav import protocol, rmw_zenoh, ros_graph
 
@@ -40,6 +41,17 @@ log = logging.getLogger(__name__)
 ROS_TRANSPORTS = ("ros2dds", "rmw_zenoh")
 
 Handler = Callable[[zenoh.Sample], None]
+
+# the robot topics published TRANSIENT_LOCAL (latched): what was sent before the bridge
+# subscribed is asked for at start. ros2dds: zenoh-bridge-ros2dds keeps such a topic in a
+# PublicationCache whose queryable is ``@ros2_pub_cache/<bridge id>/<key>`` (route_publisher.rs,
+# ``KE_PREFIX_PUB_CACHE``: what its own remote routes fetch); rmw_zenoh: the robot's publisher is
+# an AdvancedPublisher with a cache, read by an AdvancedSubscriber with history (rmw_zenoh's
+# rmw_publisher_data.cpp / rmw_subscription_data.cpp for TRANSIENT_LOCAL)
+LATCHED = {protocol.ROS_TF_STATIC}
+ROS2DDS_PUB_CACHE = "@ros2_pub_cache"
+# the QoS an rmw_zenoh subscriber token declares per topic (default: the sensor profile)
+RMW_QOS = {protocol.ROS_TF: rmw_zenoh.TF_QOS, protocol.ROS_TF_STATIC: rmw_zenoh.TF_STATIC_QOS}
 
 # how often a ros2dds link asks zenoh-bridge-ros2dds's admin space again for the velocity
 # topic's subscribers (the robot's base may come up, or restart with another type, after us)
@@ -112,12 +124,23 @@ class Ros2DdsLink:
                                               express=True)
         self._subs = [session.declare_subscriber(protocol.ros_key(topic, namespace), handler)
                       for topic, handler in handlers.items()]
+        for topic in LATCHED & handlers.keys():  # what the robot latched before we subscribed
+            self._fetch(protocol.ros_key(topic, namespace), handlers[topic], discover_s)
         self._check(discover_s)
         self._stop = threading.Event()
         self._recheck_s = RECHECK_S if recheck_s is None else recheck_s
         self._watcher = threading.Thread(target=self._watch, name="ros2dds-cmd-type",
                                          daemon=True)
         self._watcher.start()
+
+    def _fetch(self, key: str, handler: Handler, timeout: float) -> None:
+        """Every sample zenoh-bridge-ros2dds's PublicationCache of ``key`` holds, to ``handler``
+        (none answers: nothing latched yet, or an older bridge; live samples come anyway)."""
+        # the cache answers with each sample's own key (``key``), disjoint from the query's
+        for reply in self.session.get(f"{ROS2DDS_PUB_CACHE}/*/{key}", timeout=timeout,
+                                      accept_replies=zenoh.ReplyKeyExpr.ANY):
+            if reply.ok is not None:
+                handler(reply.ok)
 
     def _declared(self, timeout: float) -> set[str]:
         """The types the robot's subscribers of the velocity topic declare, from every
@@ -208,9 +231,15 @@ class RmwZenohLink:
         for entity_id, (topic, handler) in enumerate(handlers.items(), start=1):
             name, msgtype = rmw_zenoh.fully_qualified(topic, namespace), topic_types[topic]
             any_hash = rmw_zenoh.topic_key(domain_id, name, msgtype, "*")
-            self._decls.append(session.declare_subscriber(any_hash, handler))
+            qos = RMW_QOS.get(topic, rmw_zenoh.SENSOR_QOS)
+            if topic in LATCHED:  # the robot's cache answers what it latched before we came
+                self._decls.append(zenoh.ext.declare_advanced_subscriber(
+                    session, any_hash, handler, history=zenoh.ext.HistoryConfig(
+                        detect_late_publishers=True, max_samples=qos.depth)))
+            else:
+                self._decls.append(session.declare_subscriber(any_hash, handler))
             sub = self._endpoint(entity_id, rmw_zenoh.SUBSCRIPTION, name, msgtype,
-                                 self._hash_for(name, msgtype), rmw_zenoh.SENSOR_QOS)
+                                 self._hash_for(name, msgtype), qos)
             self._decls.append(session.liveliness().declare_token(sub.token()))
         self._cmd_id = len(handlers) + 1
         with self._lock:

@@ -1,9 +1,9 @@
 """``aifnav serve bridge``: plans in, observations out, and a robot that stops by itself.
 
 Keys (DESIGN §3): subscribes ``plan``, ``episode`` and ``selector/heartbeat``; publishes ``obs``
-once per model step; answers ``bridge/state`` and, in sim, ``bridge/reset``; holds
-``alive/bridge/<backend>``; watches ``alive/**`` and drops the plan when the selector, the policy
-or the world model vanishes.
+once per model step (ros2: and ``tf``, the robot's own /tf and /tf_static); answers
+``bridge/state`` and, in sim, ``bridge/reset``; holds ``alive/bridge/<backend>``; watches
+``alive/**`` and drops the plan when the selector, the policy or the world model vanishes.
 
 Plans are played by id; each observation carries the id of the plan whose step ended with it
 ('' while the robot stood idle) and whether the clock is lockstep. A plan whose ``after`` names the
@@ -100,6 +100,8 @@ class BridgeConfig(BaseModel):
     stamped: bool = False  # the velocity type to start with; the robot's subscriber's wins
     cmd_topic: str = protocol.ROS_CMD_VEL  # e.g. cmd_vel_stamped, or a twist_mux input
     distro: str = "humble"
+    # the robot's /tf_static is re-sent on aif/<robot>/tf this often (presets says why)
+    tf_static_every_s: float = Field(default=presets.TF_STATIC_EVERY_S, gt=0.0)
     # sim backend
     variant: str = "main"
     seed: int = 0
@@ -142,6 +144,10 @@ class Bridge:
         self.monitor = CollisionMonitor() if on else None
         self.monitor_note = ""  # the last verdict that changed a command, this episode
         self.monitor_stops = self.monitor_slows = 0
+        # plans dropped with the robot stopped while nothing was asked to stop it: a producer's
+        # presence token lost, a heartbeat naming another plan (the dead-man's lapses are the
+        # player's); benchmarks/load.py counts them under load as spurious safety stops
+        self.stops: collections.Counter[str] = collections.Counter()
         self._note = ""  # the verdict the next observation reports ('' none since the last)
         self.stop = threading.Event()
         self.episode = 0
@@ -190,6 +196,8 @@ class Bridge:
                 protocol.key_alive_any(r), self._on_liveliness, history=True),
         ]
         self.pub_cmd = None  # the robot's cmd_vel: streaming backends only
+        self.pub_tf = None  # the robot's transform tree: the ros2 backend only
+        self._static_sent = float("-inf")  # monotonic: when /tf_static last went out
         if isinstance(backend, SteppedBackend):  # the bridge drives the clock and can teleport
             self._decls += [
                 session.declare_queryable(protocol.key_bridge_reset(r), self._on_reset),
@@ -203,6 +211,10 @@ class Bridge:
             self.pub_cmd = ros_link.open_link(robot, backend, handlers, cfg.ros_transport,
                                               cfg.namespace, cfg.domain_id, cfg.cmd_topic)
             self._decls.append(self.pub_cmd)
+            # the robot's own /tf and /tf_static, relayed from the obs loop (_relay_tf)
+            self.pub_tf = session.declare_publisher(protocol.key_tf(r),
+                                                    reliability=zenoh.Reliability.RELIABLE)
+            self._decls.append(self.pub_tf)
             self._loops = [self._control_loop, self._obs_loop]
         else:
             raise TypeError(f"backend must be a SteppedBackend or a StreamingBackend, got "
@@ -306,6 +318,7 @@ class Bridge:
         self.fresh = False  # in the selector's episode: joined (no adopting another from now)
         dropped = self.player.renew(now, hb.plan_id, hb.stamp)
         if dropped:
+            self.stops["disowned"] += 1
             log.warning("plan %s dropped (robot stopped): the selector's heartbeat names %r",
                         dropped, hb.plan_id)
 
@@ -313,6 +326,7 @@ class Bridge:
         """A loop's tick: drop a plan the heartbeat disowns once its wait ran out."""
         dropped = self.player.check(time.monotonic())
         if dropped:
+            self.stops["disowned"] += 1
             log.warning("plan %s dropped (robot stopped): the selector's heartbeat names %r",
                         dropped, self.player.named)
 
@@ -349,6 +363,7 @@ class Bridge:
                                        sample.kind == zenoh.SampleKind.PUT)
         if change is not None and change[1]:
             dropped = self.player.abort()
+            self.stops["gone"] += 1
             log.warning("%s gone: robot stopped%s", sample.key_expr,
                         f" (aborted plan {dropped})" if dropped else "")
 
@@ -380,6 +395,7 @@ class Bridge:
             last_cmd=self.last_cmd, episode=self.episode, path=path, events=events,
             monitor=self.monitor_note, monitor_stops=self.monitor_stops,
             monitor_slows=self.monitor_slows, kidnapped=self.kidnapped, kidnaps=self.kidnaps,
+            safety_stops={**self.stops, "lapsed": self.player.lapsed},
             stamp=time.time(), **self._power())
         query.reply(query.key_expr, state.encode())
 
@@ -617,8 +633,30 @@ class Bridge:
             self.last_cmd = cmd
             self.stop.wait(max(0.0, period - (time.monotonic() - now)))
 
+    def _relay_tf(self) -> None:
+        """The robot's tree on ``tf``, once per model step at most: /tf at 50 Hz and more would
+        flood the aifnav side for a view that draws at the observation rate, so each edge's
+        latest transform since the last step goes out, in one message; /tf_static when it
+        changed and every ``tf_static_every_s`` (``presets.TF_STATIC_EVERY_S`` says why)."""
+        take, tree = getattr(self.backend, "take_tf", None), getattr(self.backend, "static_tf",
+                                                                     None)
+        if self.pub_tf is None or take is None or tree is None:
+            return
+        now = time.time()
+        dynamic = take()
+        if dynamic:
+            self.pub_tf.put(protocol.TfMessage(robot=self.cfg.robot, transforms=dynamic,
+                                               stamp=now).encode())
+        static, changed = tree()
+        if static and (changed or time.monotonic() - self._static_sent
+                       >= self.cfg.tf_static_every_s):
+            self.pub_tf.put(protocol.TfMessage(robot=self.cfg.robot, static=True,
+                                               transforms=static, stamp=now).encode())
+            self._static_sent = time.monotonic()
+
     def _obs_loop(self, progress: sdnotify.Progress) -> None:
-        """One observation per model step, carrying the command that was executed during it."""
+        """One observation per model step, carrying the command that was executed during it,
+        and the robot's transform tree as it stands then (:meth:`_relay_tf`)."""
         next_t = time.monotonic()
         executed, pid = (0.0, 0.0), ""
         while not self.stop.is_set():
@@ -627,6 +665,7 @@ class Bridge:
             if frame is not None:
                 self._publish(frame, executed, pid)
                 self.step += 1
+            self._relay_tf()
             due = None if self.kidnapped else self.player.due(time.monotonic())
             executed, pid = (due[2], due[0]) if due else ((0.0, 0.0), "")
             if due and self.monitor is not None:

@@ -1,7 +1,8 @@
 """``aifnav view``: the loop live in Foxglove, and recorded as MCAP with ``--record FILE.mcap``.
 
-Keys (DESIGN §3), all read-only: subscribes ``obs`` and ``goal``; asks the selector's goal
-queryable once at start and ``selector/plan`` at ``--report-hz``; holds ``alive/view/foxglove``.
+Keys (DESIGN §3), all read-only: subscribes ``obs``, ``goal`` and ``tf`` (the robot's own
+tree); asks the selector's goal queryable once at start and ``selector/plan`` at
+``--report-hz``; holds ``alive/view/foxglove``.
 What it hears goes to :class:`aifnav.view.channels.View`, whose context has the Foxglove SDK's
 WebSocket server (open ``ws://HOST:PORT`` in the Foxglove app: "Open connection" → "Foxglove
 WebSocket") and, with ``--record``, an MCAP writer. Nothing here can move the robot.
@@ -43,6 +44,8 @@ class ViewService:
                                        self._decoded(protocol.Observation, view.on_obs)),
             session.declare_subscriber(protocol.key_goal(robot),
                                        self._decoded(protocol.Goal, view.on_goal)),
+            session.declare_subscriber(protocol.key_tf(robot),
+                                       self._decoded(protocol.TfMessage, view.on_tf)),
             transport.declare_alive(session, robot, "view", "foxglove"),
         ]
         self._thread = threading.Thread(target=self._poll, name="view-reports", daemon=True)
