@@ -65,6 +65,12 @@ def wants(cmd_topic: str = protocol.ROS_CMD_VEL, image_topic: str = protocol.ROS
              "optional: observations then carry the charge", False),
         Want("dock", protocol.ROS_DOCK, PUB, (ros_msgs.DOCK_STATUS,),
              "optional: observations then carry the dock status", False),
+        Want("tf", protocol.ROS_TF, PUB, (ros_msgs.TF_MESSAGE,),
+             "optional: the view then draws the robot's own frames (robot_state_publisher, the "
+             "base's odom → base_link)", False),
+        Want("tf_static", protocol.ROS_TF_STATIC, PUB, (ros_msgs.TF_MESSAGE,),
+             "optional: the view then draws the robot's fixed frames (robot_state_publisher)",
+             False),
     ]
 
 
