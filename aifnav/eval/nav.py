@@ -11,6 +11,9 @@ Settings (paper Sections IV-G, IV-J):
 - ``aliased`` (issue 21): 18 cases of the same structure in the aliased room, whose two halves
   are alike but for one cue (``patterns.CASES_ALIASED``): from the wall-facing (Exp) starts the
   view cannot tell which half the robot is in, and a wrong guess leads to the goal's bare twin.
+- ``aliased-sign`` (issue 21): 18 cases in the signpost room (``patterns.CASES_SIGN``), its two
+  cues off the natural paths: from the Exp starts only a deliberate look at a niche in a side
+  wall tells the halves apart, and the recess ahead is the goal's bare twin.
 
 Each trial drives the running services over Zenoh (or a stack this command launches with
 ``--launch``), sim in lockstep, 1000-step limit, success = goal area entered. Results append to
@@ -83,7 +86,7 @@ BOUNDS = {"random": "bound: random pick among the candidates",
           "belief": "bound: information about the pose + expected path distance over a pose "
                     "belief (perfect camera model)",
           "belief-extrinsic": "bound: the expected path distance over the pose belief alone"}
-SETTINGS = ("main", "main-b", "random", "unseen", "aliased")
+SETTINGS = ("main", "main-b", "random", "unseen", "aliased", "aliased-sign")
 
 
 def trial_seed(seed: int, case_id: str, trial: int) -> int:
@@ -279,6 +282,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--launch", action="store_true",
                         help="start the method's whole stack as processes (else use running ones)")
     parser.add_argument("--limit", type=int, default=None, help="run at most this many trials")
+    parser.add_argument("--cases", default=None, metavar="ID,ID,...",
+                        help="run only these case ids of the setting (a quick check)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--contact", default=DEFAULT_CONTACT, choices=CONTACT_MODELS,
                         help="--launch: the sim's contact model (aifnav.sim.room; reflex: the "
@@ -367,6 +372,12 @@ def run(args: argparse.Namespace) -> int:
                          f"monitor or another --out")
     specs = trial_specs(args.setting, args.trials, args.seed, cfg.policy.kind, args.kidnap)
     todo = [s for s in specs if (s.case_id, s.trial) not in done]
+    if args.cases is not None:
+        wanted = {c.strip() for c in args.cases.split(",") if c.strip()}
+        unknown = wanted - {s.case_id for s in specs}
+        if unknown:
+            raise SystemExit(f"--cases: no case {sorted(unknown)} in setting {args.setting!r}")
+        todo = [s for s in todo if s.case_id in wanted]
     if args.limit is not None:
         todo = todo[: args.limit]
     log.info("%s/%s: %d trials, %d done, %d to run", cfg.label(), args.setting, len(specs),

@@ -26,7 +26,8 @@ def _parse_hw(text: str) -> tuple[int, int]:
 
 def add_args(parser: argparse.ArgumentParser, word: str) -> None:
     parser.add_argument("--variant", default="main",
-                        help="main | unseen | aliased, + swaps like main+swap:red_a=blue")
+                        help="main | unseen | aliased | aliased-sign, + swaps like "
+                             "main+swap:red_a=blue")
     parser.add_argument("--out", required=True,
                         help="PNG path (a directory with --pattern all)")
     if word == "snapshot":

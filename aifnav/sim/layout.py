@@ -180,10 +180,55 @@ def aliased_items() -> list[Item]:
     return items
 
 
-VARIANTS = ("main", "unseen", "aliased")
+# The signpost room (issue 21, ``aliased-sign``): a T-maze in the room, built so that exploring
+# pays. The same 180° symmetry and plain finish as the aliased room, but the two cues are seen
+# only from close by, off the natural paths:
+# - the signpost: a white mat on the floor of a niche (two wardrobes) in the middle of the west
+#   wall, level with the starts; a camera 0.35 m up sees a floor mat shrink with the cube of
+#   the distance, so only a robot that goes within about 1 m of the niche and looks in finds
+#   it. Its twin niche, in the east wall, is bare. (A sign on the niche's wall was seen from
+#   63 % of the poses in the middle of the room: by any candidate that turned.)
+# - the goal cue: a small black sign on the inner face of the south recess's west wardrobe, in
+#   the goal views; from the middle of the room a sliver of a thumbnail pixel, seen edge-on.
+#   The north recess, its twin, is bare.
+# The meeting table is gone: the starts stand on the room's east-west midline, between the
+# niches, and the recesses face each other across an open floor.
+SIGN_Y = ROOM_L / 2  # the niches' axis: the midline
+NICHE_HALF_W = 0.4  # m: the opening between the niche's wardrobes
+# white on the dark floor, black on the plain walls: the most contrast a thumbnail can show
+SIGN_COLOR = "white"
+GOAL_CUE_COLOR = "black"
+
+
+def aliased_sign_items() -> list[Item]:
+    """Every placement of the signpost room: one half, its twins, the signpost and the goal
+    cue."""
+    rng = np.random.default_rng(13)
+    off = RECESS_HALF_W + WARDROBE_HALF_W
+    half = [Item("wardrobe", f"wardrobe_{k}", x, 0.3, math.pi / 2)
+            for k, x in enumerate((RECESS_X - off, RECESS_X + off))]
+    off = NICHE_HALF_W + WARDROBE_HALF_W
+    half += [Item("wardrobe", f"niche_{k}", 0.3, y, 0.0)
+             for k, y in enumerate((SIGN_Y - off, SIGN_Y + off))]
+    half += [Item("desk", "desk_w", DESK_DEPTH / 2, 1.35, 0.0),
+             Item("desk_chair", "chair_w", CHAIR_FROM_WALL, 1.35,
+                  math.pi + float(rng.uniform(-0.12, 0.12))),
+             Item("cabinet", "cabinet", ROOM_W - 0.22, 1.3, math.pi),
+             Item("stool", "red", 3.75, 1.95, color="red"),
+             Item("stool", "green", 1.0, 0.55, color="green"),
+             Item("door", "door", 4.1, 0.0, math.pi / 2)]
+    items = half + [rotate(it) for it in half]
+    items.append(Item("sign", "signpost", 0.0, SIGN_Y, 0.0, color=SIGN_COLOR, style=2))
+    # on the wardrobe's face towards the recess's axis (x = RECESS_X - RECESS_HALF_W)
+    items.append(Item("sign", "goal_cue", RECESS_X - RECESS_HALF_W, 0.3, 0.0,
+                      color=GOAL_CUE_COLOR, style=1))
+    return items
+
+
+VARIANTS = ("main", "unseen", "aliased", "aliased-sign")
 # how walls, floor and light are finished: "office" (tinted walls, textured floor, slanted
 # daylight) or "plain" (alike in every direction: what the aliased room's symmetry needs)
-FINISH = {"main": "office", "unseen": "office", "aliased": "plain"}
+FINISH = {"main": "office", "unseen": "office", "aliased": "plain", "aliased-sign": "plain"}
 
 
 def finish_for(variant: str) -> str:
@@ -192,13 +237,15 @@ def finish_for(variant: str) -> str:
 
 def items_for(variant: str = "main") -> list[Item]:
     """Placements of ``variant``: ``main`` | ``unseen`` (adds the blue and yellow stools) |
-    ``aliased`` (two halves alike but for one cue, :func:`aliased_items`), each
+    ``aliased`` (two halves alike but for one cue, :func:`aliased_items`) | ``aliased-sign``
+    (the same, its cues off the natural paths, :func:`aliased_sign_items`), each
     optionally followed by colour swaps ``+swap:<stool>=<colour>``, e.g. ``main+swap:red_a=blue``.
     """
     base, *mods = variant.split("+")
     if base not in VARIANTS:
         raise ValueError(f"variant must start with one of {VARIANTS}, got {variant!r}")
-    items = aliased_items() if base == "aliased" else base_items()
+    builders = {"aliased": aliased_items, "aliased-sign": aliased_sign_items}
+    items = builders.get(base, base_items)()
     if base == "unseen":
         items += list(UNSEEN_STOOLS)
     for mod in mods:

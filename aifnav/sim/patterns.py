@@ -129,10 +129,47 @@ CASES_ALIASED: list[Case] = [
     for i, (s, g) in enumerate((s, g) for s in START_PATTERNS_ALIASED
                                for g in GOAL_PATTERNS_ALIASED)
 ]
+# The signpost setting (issue 21, ``aliased-sign``), in the signpost room
+# (``layout.aliased_sign_items``), where exploring must pay. Its cues are seen only from within
+# about 1 m, so an Exp start and a NoExp start cannot share a place as in the paper: three start
+# places, each an Exp pose on the room's north-south axis and a NoExp pose by a cue.
+# - Exp ("wall"): on the axis, facing the bare north recess. The view equals the twin's (who
+#   faces the goal recess; thumbnail distance < 0.05), and so does every view turning in place
+#   (< 0.5): only a detour of a metre to a niche settles it, and the expected path distance
+#   favours nothing but the nearer of the two recesses. A robot that drives at the recess it
+#   sees learns it is the wrong one about 1 m before it, then crosses the room back
+#   (``tests/test_aliased_sign.py``).
+# - NoExp ("interior"): looking into a niche from 1.2 m: the signpost, or the bare niche whose
+#   twin view shows it (distance 3–6).
+# - Goals: at the mouth of the south recess, looking at the goal cue (distance to the twin > 4).
+PATTERNS_SIGN: dict[int, Pattern] = {
+    28: Pattern("As-sign", 1.15, 3.15, math.pi, "interior"),
+    29: Pattern("As-recess", 2.35, 2.65, math.pi / 2, "wall"),
+    30: Pattern("Cs-sign", 1.2, 3.6, -2.6, "interior"),
+    31: Pattern("Cs-recess", 2.35, 3.15, math.pi / 2, "wall"),
+    32: Pattern("Bs-niche", 3.55, 3.15, 0.0, "interior"),
+    33: Pattern("Bs-recess", 2.35, 3.65, math.pi / 2, "wall"),
+    34: Pattern("goal-sign-front", 2.45, 0.85, -2.55, "goal"),
+    35: Pattern("goal-sign-in", 2.65, 0.45, -2.95, "goal"),
+    36: Pattern("goal-sign-west", 2.2, 0.9, -2.5, "goal"),
+}
+START_PATTERNS_SIGN = (28, 29, 30, 31, 32, 33)
+GOAL_PATTERNS_SIGN = (34, 35, 36)
+CASES_SIGN: list[Case] = [
+    Case(case_id=55 + i, start=s, goal=g, exploration=PATTERNS_SIGN[s].role == "wall")
+    for i, (s, g) in enumerate((s, g) for s in START_PATTERNS_SIGN for g in GOAL_PATTERNS_SIGN)
+]
 # every case set by the name eval nav's --setting gives it, and the room variant it runs in
-CASE_SETS: dict[str, list[Case]] = {"main": CASES, "main-b": CASES_B, "aliased": CASES_ALIASED}
-CASE_VARIANTS: dict[str, str] = {"main": "main", "main-b": "main", "aliased": "aliased"}
-ALL_PATTERNS: dict[int, Pattern] = {**PATTERNS, **PATTERNS_B, **PATTERNS_ALIASED}
+CASE_SETS: dict[str, list[Case]] = {"main": CASES, "main-b": CASES_B, "aliased": CASES_ALIASED,
+                                    "aliased-sign": CASES_SIGN}
+CASE_VARIANTS: dict[str, str] = {"main": "main", "main-b": "main", "aliased": "aliased",
+                                 "aliased-sign": "aliased-sign"}
+# the patterns drawn on each room variant's map
+VARIANT_PATTERNS: dict[str, dict[int, Pattern]] = {
+    "main": PATTERNS, "unseen": PATTERNS, "aliased": PATTERNS_ALIASED,
+    "aliased-sign": PATTERNS_SIGN}
+ALL_PATTERNS: dict[int, Pattern] = {**PATTERNS, **PATTERNS_B, **PATTERNS_ALIASED,
+                                    **PATTERNS_SIGN}
 
 # Unseen-obstacle setting (paper Section IV-F): the two cases whose start and goal views both
 # show a stool. Their conditions, as Room variants for the trial and for rendering the goal:

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from aifnav.sim.layout import COLORS, ROOM_L, ROOM_W
-from aifnav.sim.patterns import GOAL_RADIUS, GOAL_YAW_TOL, PATTERNS, PATTERNS_ALIASED
+from aifnav.sim.patterns import GOAL_RADIUS, GOAL_YAW_TOL, PATTERNS, VARIANT_PATTERNS
 
 if TYPE_CHECKING:
     from aifnav.sim.room import Room
@@ -70,10 +70,26 @@ def draw_room(ax, variant: str = "main", room: Room | None = None, patterns: boo
                     lw=6)
             ax.text(x + 0.15 * c, y + 0.15 * s, "door" if item.kind == "door" else "cue",
                     ha="center", va="center", fontsize=7)
+        elif item.kind == "sign":
+            from aifnav.sim.scene import SIGN_SIZES
+
+            c, s = math.cos(item.yaw), math.sin(item.yaw)
+            x, y, hw = item.x + 0.03 * c, item.y + 0.03 * s, SIGN_SIZES[item.style][0]
+            rgb = COLORS[item.color or "orange"]
+            if item.style == 2:  # a floor mat: its outline, so a white one shows
+                d = 2 * SIGN_SIZES[2][1]
+                ax.add_patch(Polygon([(x + hw * s, y - hw * c), (x - hw * s, y + hw * c),
+                                      (x - hw * s + d * c, y + hw * c + d * s),
+                                      (x + hw * s + d * c, y - hw * c + d * s)],
+                                     closed=True, fc=rgb, ec="0.2", lw=0.8))
+            else:
+                ax.plot([x + hw * s, x - hw * s], [y - hw * c, y + hw * c], color=rgb, lw=4)
+            ax.text(x + 0.3 * c, y + 0.3 * s, item.name.replace("_", " "), ha="center",
+                    va="center", fontsize=6, rotation=90 if abs(s) < 0.5 else 0)
         elif item.kind == "stool":
             ax.text(item.x, item.y - 0.3, item.name, ha="center", va="top", fontsize=6)
     if patterns:
-        shown = PATTERNS_ALIASED if room.variant.split("+")[0] == "aliased" else PATTERNS
+        shown = VARIANT_PATTERNS.get(room.variant.split("+")[0], PATTERNS)
         for pid, pat in shown.items():
             color = ROLE_COLORS[pat.role]
             if pat.role == "goal":

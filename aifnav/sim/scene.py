@@ -212,6 +212,26 @@ def poster_parts(color: str) -> list[Part]:
             _box(0.275, 0.55, 0.0015, 0.285, 0, 0.0015, rgb, collide=False)]
 
 
+# a sign's (half width, half height, centre height), m, by its style: 1 a sign on a wall or a
+# face (the goal cue: small, so that from across the room it covers a fraction of a thumbnail
+# pixel); 2 a mat on the floor before a wall (the signpost: seen from a camera 0.35 m up it
+# shrinks with the cube of the distance, so only a robot within about 1 m sees it), its height
+# its half depth from the wall
+SIGN_SIZES = {1: (0.2, 0.22, 0.45), 2: (0.35, 0.28, 0.0015)}
+
+
+def sign_parts(color: str, style: int) -> list[Part]:
+    """A sign (local +x out of its wall), 8 mm thick with a white border, or a 3 mm floor mat:
+    seen, never touched, and within 1 cm of the bare wall or floor to the LiDAR."""
+    if style not in SIGN_SIZES:
+        raise ValueError(f"sign style must be one of {sorted(SIGN_SIZES)}, got {style!r}")
+    hw, hh, z = SIGN_SIZES[style]
+    if style == 2:
+        return [_box(hh, hw, z, hh + 0.02, 0, z, COLORS[color], collide=False)]
+    return [_box(0.004, hw + 0.03, hh + 0.03, 0.004, 0, z, (0.95, 0.95, 0.93), collide=False),
+            _box(0.008, hw, hh, 0.008, 0, z, COLORS[color], collide=False)]
+
+
 def item_parts(item: Item) -> list[Part]:
     builders = {
         "desk": lambda it: desk_parts(it.style),
@@ -225,6 +245,7 @@ def item_parts(item: Item) -> list[Part]:
         "cabinet": lambda it: cabinet_parts(),
         "wardrobe": lambda it: wardrobe_parts(),
         "poster": lambda it: poster_parts(it.color or "orange"),
+        "sign": lambda it: sign_parts(it.color or "orange", it.style),
     }
     if item.kind not in builders:
         raise ValueError(f"item {item.name!r}: kind must be one of {sorted(builders)}, "
