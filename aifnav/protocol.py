@@ -174,6 +174,23 @@ class Presence:
     def missing(self) -> list[str]:
         return [s for s, kinds in self.kinds.items() if not kinds]
 
+    def resync(self, keys: list[str]) -> list[str]:
+        """Every watched service's kinds set to the tokens ``keys`` (a liveliness query's answer:
+        the router's view now); returns the services that were missing and are back. A stream
+        of PUTs and DELETEs can end wrong after a lease lapse and reconnect (a DELETE of the old
+        link delivered after the PUT of the new one), so a service missing for long is checked."""
+        found: dict[str, set[str]] = {s: set() for s in self.kinds}
+        for key in keys:
+            try:
+                _, service, kind = parse_alive(key)
+            except ProtocolError:
+                continue
+            if service in found:
+                found[service].add(kind)
+        back = [s for s in self.missing() if found[s]]
+        self.kinds = found
+        return back
+
 
 # ROS 2 topics as zenoh-bridge-ros2dds maps them (DESIGN §4): the topic name without its leading
 # slash, under the bridge's namespace if it has one.

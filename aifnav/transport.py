@@ -204,6 +204,12 @@ def declare_alive(session: zenoh.Session, robot: str, service: str, kind: str):
     return session.liveliness().declare_token(protocol.key_alive(robot, service, kind))
 
 
+def alive_now(session: zenoh.Session, key: str, timeout: float = 1.0) -> list[str]:
+    """The liveliness tokens matching ``key`` as a query finds them now (the router's view)."""
+    return [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout)
+            if r.ok is not None]
+
+
 def is_put(sample: zenoh.Sample) -> bool:
     """A sample that puts (a liveliness token declared); False for a delete (token gone)."""
     return sample.kind == zenoh.SampleKind.PUT

@@ -146,6 +146,7 @@ def test_decision_picks_argmin_G_and_publishes_its_first_T_a_steps(net, mode, ex
         assert rep.method == cfg.label() and rep.mode == mode and not rep.method_mismatch
         assert json.loads(rep.method_json) == cfg.model_dump(mode="json")
         assert rep.precision == pytest.approx(efe.precision(0))
+        _wait(lambda: plans)  # the report can come back before the plan's put arrives
         assert plans[0].actions.shape == (32, 2)
         assert np.allclose(plans[0].actions, _candidates()[rep.chosen, 2:34])
         assert rep.timings_ms["total"] > 0 and rep.policy_kind == "stand-in"

@@ -130,6 +130,8 @@ def decision_seed(trial: int | None, seed: int | None, episode: int, n: int) -> 
 
 # services whose liveliness the selector needs to plan (and to vouch for its plans)
 NEEDED = ("policy", "worldmodel", "bridge")
+# a needed service missing from the token stream is checked with a liveliness query this often
+RESYNC_S = 1.0
 
 
 class Selector:
@@ -157,6 +159,7 @@ class Selector:
         self.overlap = Overlap(cfg.lead, cfg.dt, self.planning.overlap, cap=self.planning.execute)
         self.horizon = presets.T_F  # the candidates' T_F, as the last proposal had it
         self.alive = protocol.Presence(NEEDED)
+        self._resynced = float("-inf")  # monotonic: the last liveliness query (_resync)
         self.heartbeat_seq = 0
         self._goal_asked = 0.0
         # the robot as its latest observation tells it (None: not reported, the sim)
@@ -360,6 +363,22 @@ class Selector:
             self._stop_robot(f"{service} service not alive")
         self.wake.set()
 
+    def _resync(self) -> None:
+        """The presence of the needed services as a liveliness query finds it now: the token
+        stream alone once left a world model "not alive" for 70 s after a lease flap, while a
+        fresh query saw its token (issue 23)."""
+        self._resynced = time.monotonic()
+        try:
+            keys = transport.alive_now(self.session, protocol.key_alive_any(self.cfg.robot))
+        except zenoh.ZError as exc:
+            log.debug("liveliness query failed: %s", exc)
+            return
+        with self.lock:
+            back = self.alive.resync(keys)
+        if back:
+            log.warning("%s alive after all (a liveliness query found the token the stream "
+                        "had lost)", " and ".join(back))
+
     def _stop_robot(self, why: str) -> None:
         """Replace the running plan by a single zero step: the robot stops now, not when the
         plan made with the lost service would have ended."""
@@ -461,6 +480,10 @@ class Selector:
         return self.overlap.lead(lockstep, self.horizon)
 
     def _missing(self) -> str:
+        with self.lock:
+            missing = self.alive.missing()
+        if missing and time.monotonic() - self._resynced >= RESYNC_S:
+            self._resync()
         with self.lock:
             missing = self.alive.missing()
             goal, refused = self.goal, self.goal_refused
