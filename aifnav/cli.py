@@ -87,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     args.command = match
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if match[0] in ("serve", "router") and hasattr(args, "nice"):
+        from aifnav import transport  # the services' and router's only: a client stays as is
+
+        transport.apply_nice(args.nice)
     return int(module.run(args) or 0)
 
 

@@ -44,6 +44,11 @@ MONITOR_SLOW_MARGIN = 0.15  # m
 # A lockstep stack (eval nav, collect own --launch) stops time, not the robot, when a lease
 # lapses; its link lease only detects a dead process, so it can be as long as zenoh's own.
 LOCKSTEP_LEASE_MS = 3000
+# Every service and the router run at this niceness where the host lets them (root or
+# CAP_SYS_NICE; the systemd units set Nice= and CPUWeight=): on a host busy with other work a
+# 300 ms link lease of a service at nice 0 lapsed once in 10 minutes at load 22, stopping the
+# robot (benchmarks/load.py); -5 gives each of its threads about 3x the share of a nice-0 one.
+SERVICE_NICE = -5
 HEARTBEAT_S = 0.1
 PLAN_LEASE_S = 0.3
 ZENOH_LEASE_MS = 300
