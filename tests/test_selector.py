@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import wait_alive
 
 from aifnav import protocol, transport
 from aifnav.method import resolve
@@ -100,12 +101,22 @@ def net(zenoh_pair):
     stand.bridge.undeclare()
 
 
+def _up(a, b, sel: Selector) -> None:
+    """The selector is on the net: ``b`` sees its token (declared after its subscribers and
+    queryables, so ``b``'s puts reach them), and it has the tokens ``a`` sees now."""
+    wait_alive(b, protocol.key_alive("tb4", "selector", "*"))
+    seen = {protocol.parse_alive(str(r.ok.key_expr))[1]
+            for r in a.liveliness().get(protocol.key_alive_any("tb4"), timeout=2.0)
+            if r.ok is not None}
+    _wait(lambda: all(sel.alive[s] for s in seen & set(sel.alive.kinds)))
+
+
 def _started(a, b, stand, cfg: SelectorConfig | None = None) -> Selector:
     """Policy and world model up, a selector, a goal and the first observation."""
     stand.start_policy()
     stand.start_worldmodel()
     sel = Selector(a, cfg or SelectorConfig()).start()
-    time.sleep(0.3)
+    _up(a, b, sel)
     b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
     _obs(b, 0)
     return sel
@@ -133,7 +144,7 @@ def test_decision_picks_argmin_G_and_publishes_its_first_T_a_steps(net, mode, ex
     cfg = resolve("paper", overrides={"efe": {"mode": mode}, "sampling": {"M": 2, "N": 3}})
     sel = Selector(a, SelectorConfig(method=cfg)).start()
     try:
-        time.sleep(0.3)
+        _up(a, b, sel)
         b.put(protocol.key_goal(), protocol.Goal(image=_img(5), name="g").encode())
         _obs(b, 0)
         rep = _wait(lambda: (r := _report(b)).status == "ok" and r)
@@ -155,7 +166,7 @@ def test_decision_picks_argmin_G_and_publishes_its_first_T_a_steps(net, mode, ex
         # the next decision waits until the plan's 32 steps have come back, and increments n
         for k in range(1, 32):
             _obs(b, k, plan_id=plans[0].plan_id)
-        time.sleep(0.3)
+        _up(a, b, sel)
         assert len(plans) == 1
         _obs(b, 32, plan_id=plans[0].plan_id)
         rep = _wait(lambda: (r := _report(b)).n == 1 and r)
@@ -168,7 +179,7 @@ def test_missing_services_publish_no_plan_say_why_and_resume(net):
     a, b, stand, plans = net
     sel = Selector(a, SelectorConfig()).start()
     try:
-        time.sleep(0.3)
+        _up(a, b, sel)
         _obs(b, 0)
         rep = _wait(lambda: (r := _report(b)).status == "waiting" and r)
         assert "policy service not alive" in rep.reason and "worldmodel" in rep.reason
@@ -195,7 +206,7 @@ def test_a_service_that_comes_back_is_planned_with_at_once_not_after_retry_s(net
     a, b, stand, plans = net
     sel = Selector(a, SelectorConfig(retry_s=30.0)).start()
     try:
-        time.sleep(0.3)
+        _up(a, b, sel)
         b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
         _obs(b, 0)
         _wait(lambda: "policy service not alive" in _report(b).reason)
@@ -297,7 +308,7 @@ def test_a_restarted_selector_takes_the_goal_from_the_service_holding_it(net):
                                                                         held.encode()))
     sel = Selector(a, SelectorConfig()).start()  # no goal was ever published to this one
     try:
-        time.sleep(0.3)
+        _up(a, b, sel)
         _obs(b, 0)
         rep = _wait(lambda: (r := _report(b)).status == "ok" and r)
         assert sel.goal.name == "kept" and rep.plan is not None and len(plans) == 1
@@ -347,7 +358,7 @@ def test_the_next_decision_starts_early_enough_and_imagines_the_rest_of_the_plan
     stand.start_worldmodel(delay=0.4)
     sel = Selector(a, SelectorConfig()).start()
     try:
-        time.sleep(0.3)
+        _up(a, b, sel)
         b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
         _obs(b, 0, lockstep=lockstep)
         _wait(lambda: len(plans) == 1)
@@ -413,7 +424,12 @@ def test_a_queued_plan_whose_running_plan_was_dropped_is_planned_again_at_once(n
         _obs(b, 33 - lead, lockstep=False)  # no plan step ran: the bridge dropped both
         _wait(lambda: len(plans) == 3)
         assert time.monotonic() - t_cut < sel.cfg.start_s
-        assert plans[2].after == "" and stand.efe_requests[2].prefix is None
+        # a fault's cut, the robot where it stopped: the rest of the running plan goes on at
+        # once (services/selector/resume.py), and the next decision follows it as usual
+        assert plans[2].after == "" and len(stand.efe_requests) == 2
+        assert np.array_equal(plans[2].actions, first.actions[32 - lead:])
+        _obs(b, 34 - lead, plan_id=plans[2].plan_id, lockstep=False)  # it plays
+        _wait(lambda: len(plans) == 4 and len(stand.efe_requests) == 3)
     finally:
         sel.close()
 
@@ -488,7 +504,7 @@ def test_the_range_term_enters_g_from_the_latest_scan_when_the_method_says(net, 
     stand.start_worldmodel()
     sel = Selector(a, SelectorConfig(method=cfg)).start()
     try:
-        time.sleep(0.3)
+        _up(a, b, sel)
         b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
         b.put(protocol.key_obs(), protocol.Observation(
             episode=0, step=0, stamp=0.0, image=_img(0), odom=protocol.Pose2D(x=0, y=0, yaw=0),

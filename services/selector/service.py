@@ -52,6 +52,7 @@ from aifnav.episodes import EpisodeGate
 from aifnav.method import MethodConfig, resolve
 from aifnav.method_cli import add_method_args, method_from_args
 from aifnav.models import clearance, decision
+from services.selector import resume
 from services.selector.overlap import Overlap, OverlapConfig
 
 log = logging.getLogger("aifnav.selector")
@@ -94,6 +95,11 @@ class Outstanding:
     done: bool = False
     done_at: float = 0.0
     cut: bool = False
+    # the last observation that carried it and the odometry then (resume.py); resumable until
+    # its own bump or the collision monitor ended it, or it was resumed once
+    last_step: int | None = None
+    odom: tuple[float, float, float] | None = None
+    resumable: bool = True
 
     def ends(self) -> int | None:
         return None if self.start is None else self.start + self.length
@@ -102,6 +108,7 @@ class Outstanding:
         if obs.plan_id == self.plan_id:
             if self.start is None:
                 self.start = obs.step - 1  # obs t carries the action of step t-1 → t
+            self.last_step, self.odom = obs.step, _odom(obs)
             if obs.step >= self.start + self.length:
                 self.end()
         elif self.start is not None:
@@ -117,6 +124,10 @@ class Outstanding:
         if self.done or end is None or self.actions is None or step >= end:
             return None
         return self.actions[max(0, self.length - (end - step)):]
+
+
+def _odom(obs: protocol.Observation) -> tuple[float, float, float]:
+    return (obs.odom.x, obs.odom.y, obs.odom.yaw)
 
 
 def decision_seed(trial: int | None, seed: int | None, episode: int, n: int) -> int | None:
@@ -159,6 +170,7 @@ class Selector:
         self.overlap = Overlap(cfg.lead, cfg.dt, self.planning.overlap, cap=self.planning.execute)
         self.horizon = presets.T_F  # the candidates' T_F, as the last proposal had it
         self.alive = protocol.Presence(NEEDED)
+        self.suspended: Outstanding | None = None  # the plan _stop_robot cut (resume.py)
         self._resynced = float("-inf")  # monotonic: the last liveliness query (_resync)
         self.heartbeat_seq = 0
         self._goal_asked = 0.0
@@ -252,6 +264,8 @@ class Selector:
         self.obs.append(obs)
         self.last_obs_time = time.monotonic()
         self._robot_state(obs)
+        if self.suspended is not None:  # steps it ran that the bridge reports after the cut
+            self.suspended.on_obs(obs)
         if self.outstanding is not None:
             self.outstanding.on_obs(obs)
             if self.outstanding.behind is not None:
@@ -294,6 +308,7 @@ class Selector:
             for p in (out, behind):
                 if p is not None:
                     p.end(cut=True)
+                    p.resumable = False  # ended for a reason: not a fault's cut
             log.info("plan %s ended early (a contact, or the collision monitor): planning "
                      "again", plan_id)
 
@@ -341,7 +356,7 @@ class Selector:
         """A new episode: n, observations and plans are cleared (caller holds the lock)."""
         self.episode, self.n = episode, 0
         self.obs.clear()
-        self.outstanding = None
+        self.outstanding = self.suspended = None
         self.history = []
         self.report = self._report(status="idle", reason=why, episode=episode)
         log.info("episode %d: n and plans cleared", episode)
@@ -385,7 +400,17 @@ class Selector:
         with self.lock:
             outstanding, episode = self.outstanding, self.episode
             self.outstanding = None
-        if outstanding is not None and not outstanding.done:  # sent, maybe not yet started
+            running = outstanding is not None and not outstanding.done
+            if outstanding is not None:  # the plan playing, to resume once all is back
+                # (not seen playing yet may be only this selector's lag: later observations
+                # tell, suspended.on_obs)
+                behind = outstanding.behind
+                playing = behind if outstanding.start is None and behind is not None and \
+                    behind.start is not None and not behind.done else outstanding
+                if not playing.done:
+                    playing.end(cut=True)
+                    self.suspended = playing
+        if running:  # sent, maybe not yet started
             stop = protocol.Plan(plan_id=f"stop-{uuid.uuid4().hex[:8]}", episode=episode,
                                  actions=np.zeros((1, 2), np.float32), dt=self.cfg.dt,
                                  stamp=time.time())
@@ -551,6 +576,8 @@ class Selector:
                 # that comes back is planned with now, not up to retry_s later
                 self.wake.wait(self.cfg.retry_s)
                 continue
+            if self._resume():
+                continue
             try:
                 self.decide()
             except (TimeoutError, transport.RemoteError, protocol.ProtocolError) as exc:
@@ -564,6 +591,35 @@ class Selector:
                                                         f"{type(exc).__name__}: {exc}")
                 self.stop.wait(self.cfg.retry_s)
                 self.wake.set()
+
+    def _resume(self) -> bool:
+        """The rest of the plan a fault cut, sent at once now that every service is back
+        (``resume.py`` says when); True when it was sent."""
+        with self.lock:
+            out = self.outstanding
+            cands = [self.suspended, out, out.behind if out is not None else None]
+            cut = next((p for p in cands if p is not None and p.done and p.cut and p.resumable),
+                       None)
+            self.suspended = None
+            if cut is None or not self.obs or self.obs[-1].lockstep:
+                return False
+            cut.resumable = False  # once
+            rest = resume.remainder(cut.actions, cut.start, cut.last_step,
+                                    time.monotonic() - cut.done_at, cut.odom,
+                                    _odom(self.obs[-1]))
+            if rest is None:
+                return False
+            plan = protocol.Plan(plan_id=uuid.uuid4().hex[:12], episode=self.episode,
+                                 actions=rest, dt=self.cfg.dt, stamp=time.time(),
+                                 stop_on_bump=self.planning.stop_on_bump)
+            self.pub_plan.put(plan.encode())
+            self.outstanding = Outstanding(plan.plan_id, len(rest), time.monotonic(), rest)
+            age = time.monotonic() - cut.done_at
+        log.warning("plan %s resumed as %s: its last %d steps, %.1f s after the fault cut it",
+                    cut.plan_id, plan.plan_id, len(rest), age)
+        self._set_report(status="ok", reason=f"resumed plan {cut.plan_id} after a fault",
+                         plan=plan)
+        return True
 
     def decide(self) -> protocol.PlanReport:
         """One decision: propose → EFE → G → argmin → plan (DESIGN §1)."""
