@@ -4,16 +4,20 @@ batched pass, for the world model's EFE (``Engine.efe_many``) and the policy's p
 
     python benchmarks/batch.py [--preset cpu] [--device cpu|cuda] [--robots 1 2 4 8]
                                [--threads 1] [--steps 64] [--out TABLE.md]
+                               [--save-models DIR]
 
 ``--preset cpu``: the committed ``models/``; other presets random weights of their sizes (the
-cost does not depend on them). Every robot: 8 candidates × T_F = 64 at the preset's M × N
-(``--steps``: fewer imagined steps a candidate, a smaller pass for a test of the script).
+cost does not depend on them; ``--save-models`` also writes them as checkpoints, which
+``fleet.py --models`` reads: gpu.sh's fleet step then builds none of its own). Every robot:
+8 candidates × T_F = 64 at the preset's M × N (``--steps``: fewer imagined steps a candidate, a
+smaller pass for a test of the script).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -32,11 +36,18 @@ from aifnav.models.worldmodel.registry import build_world_model
 from aifnav.paths import MODELS
 
 
-def models(preset: str, device: torch.device):
-    if preset == "cpu":
-        return (load_world_model(MODELS / "mtrssm", str(device)),
-                load_feature(MODELS / "feature", str(device)),
-                load_policy(MODELS / "diffusion", str(device)))
+def models(preset: str, device: torch.device, save: Path | None = None):
+    """``save``: a preset of random weights is written there as fleet.py writes its own (its
+    ``--models``), and read back."""
+    if save is not None and preset != "cpu":
+        from fleet import random_models  # beside this file
+
+        random_models(preset, save)
+    root = MODELS if preset == "cpu" else save
+    if root is not None:
+        return (load_world_model(root / "mtrssm", str(device)),
+                load_feature(root / "feature", str(device)),
+                load_policy(root / "diffusion", str(device)))
     fcfg = presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, preset)
     return (build_world_model(world_model_config("mtrssm", preset)).to(device).eval(),
             FeatureEncoder(fcfg).to(device).eval(),
@@ -62,13 +73,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=presets.T_F,
                         help="imagined steps a candidate (a smaller pass, for a test)")
     parser.add_argument("--out", default=None)
+    parser.add_argument("--save-models", default=None, metavar="DIR",
+                        help="a preset of random weights: also write them to DIR as checkpoints "
+                             "(fleet.py --models DIR then skips building its own)")
     args = parser.parse_args(argv)
     if not 1 <= args.steps <= presets.T_F:
         parser.error(f"--steps must be in 1 … {presets.T_F}, got {args.steps}")
     torch.set_num_threads(args.threads)
     retain_freed_memory()  # as Engine.load does for the service
     device = torch.device(args.device)
-    wm, feature, policy = models(args.preset, device)
+    wm, feature, policy = models(args.preset, device,
+                                 Path(args.save_models) if args.save_models else None)
     engine = Engine(wm, feature, device)
     M, N = method.sampling_of(args.preset)
     rng = np.random.default_rng(0)

@@ -132,20 +132,29 @@ for opt in $OPTIONS; do
 done
 
 # does batching several robots pay on this device (what the services' batch caps rest on)
+# the fleet's preset of random weights, written by its batch step (the fleet step then skips
+# building its own; cpu: the committed models/)
+FLEET_MODELS="$LOGS/models-$FLEET_PRESET"
+rm -rf "$FLEET_MODELS"
 read -r -a batch_robots <<< "$BATCH_ROBOTS"
 for preset in "${presets[@]}"; do
+  save_args=()
+  [ "$preset" != "$FLEET_PRESET" ] || [ "$preset" = cpu ] || save_args=(--save-models "$FLEET_MODELS")
   rm -f "$OUT/batch-$preset.md"
   step "batch-$preset" "$OUT/batch-$preset.md" "$STEP_LIMIT" -- \
     "$PY" benchmarks/batch.py --device "$DEVICE" --preset "$preset" \
-      --robots "${batch_robots[@]}" "${steps_args[@]}" --out "$OUT/batch-$preset.md"
+      --robots "${batch_robots[@]}" "${steps_args[@]}" "${save_args[@]}" \
+      --out "$OUT/batch-$preset.md"
 done
 
 read -r -a robots <<< "$FLEET_ROBOTS"
+models_args=()
+[ ! -d "$FLEET_MODELS/diffusion" ] || models_args=(--models "$FLEET_MODELS")
 rm -f "$OUT/fleet-$FLEET_PRESET/table.md"
 step "fleet-$FLEET_PRESET" "$OUT/fleet-$FLEET_PRESET/table.md" "$FLEET_LIMIT" -- \
   "$PY" benchmarks/fleet.py --device "$DEVICE" --preset "$FLEET_PRESET" --robots "${robots[@]}" \
-    --seconds "$FLEET_SECONDS" --warmup "$FLEET_WARMUP" --out "$OUT/fleet-$FLEET_PRESET" \
-    --logs "$LOGS/fleet-$FLEET_PRESET"
+    --seconds "$FLEET_SECONDS" --warmup "$FLEET_WARMUP" "${models_args[@]}" \
+    --out "$OUT/fleet-$FLEET_PRESET" --logs "$LOGS/fleet-$FLEET_PRESET"
 
 echo "gpu.sh: $FAILED step(s) failed; report in $REPORT"
 exit "$FAILED"

@@ -32,6 +32,14 @@ def pytest_configure(config):
     import torch
 
     torch.set_num_threads(1)
+    # Figures are written but never looked at here: skip the layout pass (0.3 s a figure, one
+    # more full draw), which only moves the axes within the same canvas.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    Figure.tight_layout = lambda self, *args, **kwargs: None
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from conftest import Heartbeats
+from conftest import Heartbeats, wait_alive
 
 from aifnav import protocol, transport
 from services.robot_bridge.player import PlanPlayer
@@ -45,7 +45,8 @@ def sim_net(request, zenoh_pair):
             obs.append(protocol.decode(protocol.Observation, s.payload.to_bytes()))
 
     b.declare_subscriber(protocol.key_obs(), on_obs)
-    time.sleep(0.5)
+    # the bridge's token, seen from b: its declarations have reached b and b's subscriber it
+    wait_alive(b, protocol.key_alive(protocol.DEFAULT_ROBOT, "bridge", "*"))
     yield bridge, b, obs, request.param
     bridge.close()
     backend.close()

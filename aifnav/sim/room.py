@@ -93,6 +93,11 @@ HAZARD_BUMP = "bump"  # /hazard_detection BUMP: the bumper pressed in the step
 HAZARD_BACKUP_LIMIT = "backup_limit"  # /hazard_detection BACKUP_LIMIT: a backward motion refused
 
 
+# free_grid's grids by (variant, res, clearance): a grid of the room costs 0.5 s and a room's
+# geometry is a function of its variant (items_for, finish_for)
+_FREE_GRIDS: dict[tuple[str, float, float], np.ndarray] = {}
+
+
 class Room:
     """MuJoCo twin of the paper's room with a TurtleBot 4 in it."""
 
@@ -343,15 +348,20 @@ class Room:
 
     def free_grid(self, res: float = 0.05, clearance: float = 0.0) -> np.ndarray:
         """(ny, nx) bool: is the footprint free with its centre at cell (j, i)'s centre
-        ((i + 0.5) res, (j + 0.5) res). Cached per (res, clearance)."""
+        ((i + 0.5) res, (j + 0.5) res). Cached per (res, clearance), and per variant in the
+        process (the room's geometry is its variant's: a second room gets a copy)."""
         key = (round(res, 6), round(clearance, 6))
         if key not in self._free_grids:
-            nx, ny = math.ceil(ROOM_W / res), math.ceil(ROOM_L / res)
-            grid = np.zeros((ny, nx), bool)
-            for j in range(ny):
-                for i in range(nx):
-                    grid[j, i] = self.is_free(((i + 0.5) * res, (j + 0.5) * res, 0.0), clearance)
-            self._free_grids[key] = grid
+            shared = (self.variant, *key)
+            if shared not in _FREE_GRIDS:
+                nx, ny = math.ceil(ROOM_W / res), math.ceil(ROOM_L / res)
+                grid = np.zeros((ny, nx), bool)
+                for j in range(ny):
+                    for i in range(nx):
+                        grid[j, i] = self.is_free(((i + 0.5) * res, (j + 0.5) * res, 0.0),
+                                                  clearance)
+                _FREE_GRIDS[shared] = grid
+            self._free_grids[key] = _FREE_GRIDS[shared].copy()
         return self._free_grids[key]
 
     def close(self) -> None:
