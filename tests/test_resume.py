@@ -19,8 +19,12 @@ def test_the_rest_of_a_plan_only_where_it_was_cut_and_soon():
     rest = resume.remainder(a, 4, 14, 1.0, here, here)  # 10 of its actions ran
     assert np.array_equal(rest, a[10:])
     assert resume.remainder(a, 4, 14, resume.RESUME_S + 0.1, here, here) is None
-    assert resume.remainder(a, 4, 14, 1.0, here, (1.03, 2.0, 0.5)) is None  # pushed 3 cm
-    assert resume.remainder(a, 4, 14, 1.0, here, (1.0, 2.0, 0.55)) is None  # turned
+    b = np.zeros((32, 2), np.float32)  # a plan standing still: any motion was not its own
+    assert resume.remainder(b, 4, 14, 1.0, here, (1.03, 2.0, 0.5)) is None  # pushed 3 cm
+    assert resume.remainder(b, 4, 14, 1.0, here, (1.0, 2.0, 0.55)) is None  # turned
+    c = np.tile(np.float32([0.3, 0.5]), (32, 1))  # its next step may have run in part
+    assert resume.remainder(c, 4, 14, 1.0, here, (1.06, 2.0, 0.6)) is not None
+    assert resume.remainder(c, 4, 14, 1.0, here, (1.1, 2.0, 0.5)) is None
     assert resume.remainder(a, 4, 14, 1.0, here, (1.0, 2.0, 0.5 + 2 * np.pi)) is not None
     assert resume.remainder(a, 4, 35, 1.0, here, here) is None  # one step left
     assert resume.remainder(a, None, None, 1.0, None, here) is None  # it never ran

@@ -11,8 +11,10 @@ the next decision is made while it plays, as after any plan.
 Only in real time (a lockstep evaluation has no faults, and its trials must not change), only a
 plan cut by a fault (not by its own bump, ``stop_on_bump``, or the collision monitor: those
 ended it for a reason), within ``RESUME_S`` of the cut, and only while the robot is where it
-stopped (its odometry within ``MOVED_M`` / ``MOVED_RAD``: pushed, lifted or driven by hand, the
-rest no longer starts where it was planned from).
+stopped: its odometry since the last observation of the plan within what the plan's next step
+could have done before the stop cut it (the bridge plays steps at its control rate, so a step
+may have run in part) plus ``MOVED_M`` / ``MOVED_RAD``. Pushed, lifted or driven by hand, the
+rest no longer starts where it was planned from.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ MIN_STEPS = 2  # fewer left than this: a decision is due anyway
 
 def remainder(actions: np.ndarray | None, start: int | None, last_step: int | None,
               cut_age_s: float, at_cut: tuple[float, float, float] | None,
-              now: tuple[float, float, float]) -> np.ndarray | None:
+              now: tuple[float, float, float], dt: float = 0.2) -> np.ndarray | None:
     """The actions of a cut plan still to run, or None when it must not be resumed.
 
     ``start``: the step its first action began at; ``last_step``: the last observation that
@@ -39,9 +41,12 @@ def remainder(actions: np.ndarray | None, start: int | None, last_step: int | No
         return None
     if cut_age_s > RESUME_S:
         return None
+    rest = actions[max(0, last_step - start):]
+    if len(rest) < MIN_STEPS:
+        return None
+    v, w = (abs(float(c)) for c in rest[0])  # the step the cut came in, maybe run in part
     dx, dy = now[0] - at_cut[0], now[1] - at_cut[1]
     dyaw = math.remainder(now[2] - at_cut[2], 2 * math.pi)
-    if math.hypot(dx, dy) > MOVED_M or abs(dyaw) > MOVED_RAD:
+    if math.hypot(dx, dy) > MOVED_M + v * dt or abs(dyaw) > MOVED_RAD + w * dt:
         return None
-    rest = actions[max(0, last_step - start):]
-    return rest if len(rest) >= MIN_STEPS else None
+    return rest

@@ -606,7 +606,7 @@ class Selector:
             cut.resumable = False  # once
             rest = resume.remainder(cut.actions, cut.start, cut.last_step,
                                     time.monotonic() - cut.done_at, cut.odom,
-                                    _odom(self.obs[-1]))
+                                    _odom(self.obs[-1]), self.cfg.dt)
             if rest is None:
                 return False
             plan = protocol.Plan(plan_id=uuid.uuid4().hex[:12], episode=self.episode,
