@@ -5,7 +5,7 @@
 
 Two network namespaces joined by a veth pair stand for the two hosts: the robot host (router,
 bridge with the ros2 backend, and a stand-in TurtleBot 4: the MuJoCo room driven by the cmd_vel
-it receives, publishing camera and odometry as CDR, stopping by itself when cmd_vel falls silent
+it receives, publishing camera, odometry and the LiDAR scan as CDR, stopping by itself when cmd_vel falls silent
 for ``BASE_TIMEOUT_S`` like a Create 3 base) and the GPU host (world model, policy, selector).
 Everything runs over mTLS through the router with the shipped default-deny ACL
 (``deploy/tls-*.json5``, certificates from ``aifnav certs``).
@@ -356,6 +356,7 @@ def main_robot(args) -> int:
     import numpy as np  # noqa: F401 - the room needs it loaded
 
     from aifnav import protocol, ros_msgs, transport
+    from aifnav.sim.lidar import MOUNT_YAW
     from aifnav.sim.room import Room
 
     room = Room(seed=0)
@@ -378,12 +379,19 @@ def main_robot(args) -> int:
     with transport.open_session(transport.make_config(config_file=args.config)) as s:
         sub = s.declare_subscriber(protocol.ROS_CMD_VEL, on_cmd)
         print("stand-in robot up", flush=True)
-        dt = 1 / 15
+        dt, k = 1 / 15, 0
         while not stop.wait(dt):
             with lock:
                 v, w = last["cmd"] if time.time() - last["t"] < BASE_TIMEOUT_S else (0.0, 0.0)
             room.step(v, w, dt)
             s.put(protocol.ROS_IMAGE, ros_msgs.encode_image(room.render(), stamp=time.time()))
+            k += 1
+            if k % 3 == 0:  # the A1M8's ~5 Hz, in rplidar_link's frame as a TurtleBot 4 sends
+                # it: without a scan the bridge's collision monitor stops every plan
+                sc = room.scan()
+                s.put(protocol.ROS_SCAN, ros_msgs.encode_scan(
+                    sc.ranges, sc.angle_min - MOUNT_YAW, sc.angle_increment, sc.range_min,
+                    sc.range_max, stamp=time.time()))
             x, y, yaw = room.odom
             s.put(protocol.ROS_ODOM, ros_msgs.encode_odometry(x, y, yaw, stamp=time.time()))
         sub.undeclare()

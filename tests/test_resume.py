@@ -16,18 +16,20 @@ from services.selector.service import Selector, SelectorConfig
 def test_the_rest_of_a_plan_only_where_it_was_cut_and_soon():
     a = np.arange(64, dtype=np.float32).reshape(32, 2)
     here = (1.0, 2.0, 0.5)
-    rest = resume.remainder(a, 4, 14, 1.0, here, here)  # 10 of its actions ran
+    rest, _ = resume.remainder(a, 4, 14, 1.0, here, here)  # 10 of its actions ran
     assert np.array_equal(rest, a[10:])
-    assert resume.remainder(a, 4, 14, resume.RESUME_S + 0.1, here, here) is None
+    assert resume.remainder(a, 4, 14, resume.RESUME_S + 0.1, here, here)[0] is None
     b = np.zeros((32, 2), np.float32)  # a plan standing still: any motion was not its own
-    assert resume.remainder(b, 4, 14, 1.0, here, (1.03, 2.0, 0.5)) is None  # pushed 3 cm
-    assert resume.remainder(b, 4, 14, 1.0, here, (1.0, 2.0, 0.55)) is None  # turned
-    c = np.tile(np.float32([0.3, 0.5]), (32, 1))  # its next step may have run in part
-    assert resume.remainder(c, 4, 14, 1.0, here, (1.06, 2.0, 0.6)) is not None
-    assert resume.remainder(c, 4, 14, 1.0, here, (1.1, 2.0, 0.5)) is None
-    assert resume.remainder(a, 4, 14, 1.0, here, (1.0, 2.0, 0.5 + 2 * np.pi)) is not None
-    assert resume.remainder(a, 4, 35, 1.0, here, here) is None  # one step left
-    assert resume.remainder(a, None, None, 1.0, None, here) is None  # it never ran
+    assert resume.remainder(b, 4, 14, 1.0, here, (1.03, 2.0, 0.5))[0] is None  # pushed 3 cm
+    assert resume.remainder(b, 4, 14, 1.0, here, (1.0, 2.0, 0.55))[0] is None  # turned
+    c = np.tile(np.float32([0.3, 0.5]), (32, 1))  # on it went along the plan, then stopped
+    ahead = resume._along(c[10:], here, 0.2)[10]  # 2.5 steps on: the base's 0.5 s timeout
+    rest, _ = resume.remainder(c, 4, 14, 1.0, here, tuple(ahead))
+    assert len(rest) == 22 - 3  # from the first step after where it stands
+    assert resume.remainder(c, 4, 14, 1.0, here, (1.1, 2.0, 0.5))[0] is None  # off the path
+    assert resume.remainder(a, 4, 14, 1.0, here, (1.0, 2.0, 0.5 + 2 * np.pi))[0] is not None
+    assert resume.remainder(a, 4, 35, 1.0, here, here)[0] is None  # one step left
+    assert resume.remainder(a, None, None, 1.0, None, here)[0] is None  # it never ran
 
 
 def _obs(b, step, plan_id="", x=0.5, lockstep=False):

@@ -406,9 +406,9 @@ class Selector:
                 # tell, suspended.on_obs)
                 behind = outstanding.behind
                 playing = behind if outstanding.start is None and behind is not None and \
-                    behind.start is not None and not behind.done else outstanding
-                if not playing.done:
-                    playing.end(cut=True)
+                    behind.start is not None and (not behind.done or behind.cut) else outstanding
+                playing.end(cut=True)  # no-op when the bridge's observations cut it first
+                if playing.cut:
                     self.suspended = playing
         if running:  # sent, maybe not yet started
             stop = protocol.Plan(plan_id=f"stop-{uuid.uuid4().hex[:8]}", episode=episode,
@@ -602,12 +602,16 @@ class Selector:
                        None)
             self.suspended = None
             if cut is None or not self.obs or self.obs[-1].lockstep:
+                if cut is not None:
+                    log.info("plan %s not resumed: %s", cut.plan_id, "no observation since"
+                             if not self.obs else "lockstep (an evaluation: no faults)")
                 return False
             cut.resumable = False  # once
-            rest = resume.remainder(cut.actions, cut.start, cut.last_step,
-                                    time.monotonic() - cut.done_at, cut.odom,
-                                    _odom(self.obs[-1]), self.cfg.dt)
+            rest, why = resume.remainder(cut.actions, cut.start, cut.last_step,
+                                         time.monotonic() - cut.done_at, cut.odom,
+                                         _odom(self.obs[-1]), self.cfg.dt)
             if rest is None:
+                log.info("plan %s not resumed: %s", cut.plan_id, why)
                 return False
             plan = protocol.Plan(plan_id=uuid.uuid4().hex[:12], episode=self.episode,
                                  actions=rest, dt=self.cfg.dt, stamp=time.time(),
