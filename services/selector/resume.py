@@ -21,7 +21,9 @@ import math
 
 import numpy as np
 
-RESUME_S = 10.0  # a cut older than this is not resumed: the scene may have changed
+# a cut older than this is not resumed: the scene may have changed. A killed service is back
+# in 15-17 s on a loaded 2-core host (imports and models: benchmarks/faults.py --busy 5)
+RESUME_S = 30.0
 MOVED_M = 0.02
 MOVED_RAD = 0.03
 MIN_STEPS = 2  # fewer left than this: a decision is due anyway
