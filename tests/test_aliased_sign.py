@@ -56,8 +56,29 @@ def test_the_cases_keep_the_papers_structure():
     assert pt.CASE_SETS["aliased-sign"] is pt.CASES_SIGN
     assert pt.CASE_VARIANTS["aliased-sign"] == "aliased-sign"
     assert sum(c.exploration for c in pt.CASES_SIGN) == 9
-    # every Exp start on the recesses' axis, facing the bare one
-    assert {(p.x, p.yaw) for p in starts(True)} == {(RECESS_X, math.pi / 2)}
+    assert {p.x for p in starts(True)} == {RECESS_X}  # every Exp start on the recesses' axis
+
+
+def test_the_exp_starts_split_between_the_two_answers():
+    """Two Exp starts are each other's twin (the same view): the goal recess (south) behind the
+    one and ahead of the other, so a choice made on the view is wrong from one of them."""
+    a, c, _ = starts(True)
+    assert np.allclose(twin(a.pose)[:2], c.pose[:2])
+    assert math.isclose(math.cos(twin(a.pose)[2] - c.yaw), 1.0)
+    ahead = [math.cos(p.yaw - (-math.pi / 2)) for p in starts(True)]
+    assert min(ahead) < -0.9 and max(ahead) > 0.9, ahead
+
+
+def test_the_path_distance_cannot_choose_between_the_hypotheses(room):
+    """From every Exp start the expected path distance to each goal (the bound's extrinsic
+    term, heading folded in) is the same, within 0.15 m, whether the robot is where it is or at
+    its twin."""
+    free = room.free_grid(0.1, 0.04)  # the belief bound's floor (bounds.BeliefBound)
+    for gid in pt.GOAL_PATTERNS_SIGN:
+        cost = bl.GoalCost(free, 0.1, pt.pattern(gid).pose)
+        for pat in starts(True):
+            here, there = cost(np.array([pat.pose, twin(pat.pose)]))
+            assert abs(here - there) < 0.15, (gid, pat.name, here, there)
 
 
 def test_exp_starts_are_alike_to_their_twins_to_camera_and_lidar(room, d2):
@@ -76,12 +97,14 @@ def test_exp_starts_are_alike_to_their_twins_to_camera_and_lidar(room, d2):
 def test_the_signpost_is_seen_from_noexp_starts_and_from_no_exp_start_turning(d2):
     """The NoExp starts look into a niche from 1.2 m: the signpost, or the bare niche whose twin
     shows it. From an Exp start no turn in place shows it (nor the goal cue): the robot must
-    go and look."""
+    go and look. The belief sums the evidence of every frame, so a turn's frames must say
+    next to nothing: the niches' kerbs hide the mat (without them 0.14 a frame, 0.35 at
+    most)."""
     for pat in starts(False):
         assert d2(pat.pose) > APART, (pat.name, d2(pat.pose))
     for pat in starts(True):
         turning = [d2((pat.x, pat.y, 2 * math.pi * k / 24)) for k in range(24)]
-        assert max(turning) < 0.5, (pat.name, np.round(turning, 2))
+        assert max(turning) < 0.15 and np.mean(turning) < 0.03, (pat.name, np.round(turning, 2))
 
 
 def test_the_recess_ahead_shows_which_it_is_only_up_close(d2):

@@ -13,7 +13,7 @@ Settings (paper Sections IV-G, IV-J):
   view cannot tell which half the robot is in, and a wrong guess leads to the goal's bare twin.
 - ``aliased-sign`` (issue 21): 18 cases in the signpost room (``patterns.CASES_SIGN``), its two
   cues off the natural paths: from the Exp starts only a deliberate look at a niche in a side
-  wall tells the halves apart, and the recess ahead is the goal's bare twin.
+  wall tells the halves apart, and the two halves put the goal on opposite sides.
 
 Each trial drives the running services over Zenoh (or a stack this command launches with
 ``--launch``), sim in lockstep, 1000-step limit, success = goal area entered. Results append to

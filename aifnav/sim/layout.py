@@ -187,7 +187,11 @@ def aliased_items() -> list[Item]:
 #   wall, level with the starts; a camera 0.35 m up sees a floor mat shrink with the cube of
 #   the distance, so only a robot that goes within about 1 m of the niche and looks in finds
 #   it. Its twin niche, in the east wall, is bare. (A sign on the niche's wall was seen from
-#   63 % of the poses in the middle of the room: by any candidate that turned.)
+#   63 % of the poses in the middle of the room: by any candidate that turned.) A kerb 8 cm
+#   high across each niche's mouth hides the mat from the room's axis: without it a robot
+#   turning there saw a sliver of it (thumbnail distance to the twin's view 0.14 a frame on
+#   average, 0.35 at most), and the belief, which sums the evidence of every frame, knew its
+#   half by step 30 of a trial that went near no niche; with it, 0.015 and 0.09.
 # - the goal cue: a small black sign on the inner face of the south recess's west wardrobe, in
 #   the goal views; from the middle of the room a sliver of a thumbnail pixel, seen edge-on.
 #   The north recess, its twin, is bare.
@@ -210,6 +214,7 @@ def aliased_sign_items() -> list[Item]:
     off = NICHE_HALF_W + WARDROBE_HALF_W
     half += [Item("wardrobe", f"niche_{k}", 0.3, y, 0.0)
              for k, y in enumerate((SIGN_Y - off, SIGN_Y + off))]
+    half.append(Item("kerb", "kerb", 0.63, SIGN_Y, 0.0))  # against the wardrobes' fronts (0.6)
     half += [Item("desk", "desk_w", DESK_DEPTH / 2, 1.35, 0.0),
              Item("desk_chair", "chair_w", CHAIR_FROM_WALL, 1.35,
                   math.pi + float(rng.uniform(-0.12, 0.12))),

@@ -133,22 +133,29 @@ CASES_ALIASED: list[Case] = [
 # (``layout.aliased_sign_items``), where exploring must pay. Its cues are seen only from within
 # about 1 m, so an Exp start and a NoExp start cannot share a place as in the paper: three start
 # places, each an Exp pose on the room's north-south axis and a NoExp pose by a cue.
-# - Exp ("wall"): on the axis, facing the bare north recess. The view equals the twin's (who
-#   faces the goal recess; thumbnail distance < 0.05), and so does every view turning in place
-#   (< 0.5): only a detour of a metre to a niche settles it, and the expected path distance
-#   favours nothing but the nearer of the two recesses. A robot that drives at the recess it
-#   sees learns it is the wrong one about 1 m before it, then crosses the room back
-#   (``tests/test_aliased_sign.py``).
-# - NoExp ("interior"): looking into a niche from 1.2 m: the signpost, or the bare niche whose
-#   twin view shows it (distance 3–6).
-# - Goals: at the mouth of the south recess, looking at the goal cue (distance to the twin > 4).
+# - Exp ("wall"): on the axis, where the two hypotheses disagree on where the goal is and the
+#   expected path distance cannot choose: As faces the bare north recess (the goal recess
+#   behind), Cs is its twin (the same view, the goal recess ahead), Bs at the centre faces
+#   across, 35° off the north recess (the goal's heading and its twin's folded in alike). The
+#   view equals the twin's (thumbnail distance < 0.05), and so does every view turning in place
+#   (< 0.15, 0.015 on average: the niches' kerbs): only a detour of 1.2–1.6 m to look into a
+#   niche settles it. The path distance to each goal (``eval.belief.GoalCost``, heading folded
+#   in) is the same from the start and from its twin within 0.15 m, so the distance alone
+#   gives no reason to go either way, and what it does from one twin is wrong from the
+#   other. A robot that drives at the bare recess has summed 1 nat of evidence 0.6 m before
+#   its mouth: a trip there and back is 3.6–4 m out of its way (``tests/test_aliased_sign.py``;
+#   results/nav/aliased-sign/README.md).
+# - NoExp ("interior"): looking into a niche over its kerb from 1.1–1.2 m: the signpost, or the
+#   bare niche whose twin view shows it (distance 2.8–3.2).
+# - Goals: at the mouth of the south recess, looking at the goal cue (distance to the twin
+#   2.9–4.4).
 PATTERNS_SIGN: dict[int, Pattern] = {
     28: Pattern("As-sign", 1.15, 3.15, math.pi, "interior"),
-    29: Pattern("As-recess", 2.35, 2.65, math.pi / 2, "wall"),
-    30: Pattern("Cs-sign", 1.2, 3.6, -2.6, "interior"),
-    31: Pattern("Cs-recess", 2.35, 3.15, math.pi / 2, "wall"),
+    29: Pattern("As-behind", 2.35, 3.05, math.pi / 2, "wall"),
+    30: Pattern("Cs-sign", 1.1, 3.6, -2.6, "interior"),
+    31: Pattern("Cs-ahead", 2.35, 3.25, -math.pi / 2, "wall"),
     32: Pattern("Bs-niche", 3.55, 3.15, 0.0, "interior"),
-    33: Pattern("Bs-recess", 2.35, 3.65, math.pi / 2, "wall"),
+    33: Pattern("Bs-across", 2.35, 3.15, math.radians(125.0), "wall"),
     34: Pattern("goal-sign-front", 2.45, 0.85, -2.55, "goal"),
     35: Pattern("goal-sign-in", 2.65, 0.45, -2.95, "goal"),
     36: Pattern("goal-sign-west", 2.2, 0.9, -2.5, "goal"),

@@ -24,6 +24,7 @@ from aifnav.sim.layout import (
     COLORS,
     DESK_DEPTH,
     DESK_WIDTH,
+    NICHE_HALF_W,
     ROOM_H,
     ROOM_L,
     ROOM_W,
@@ -232,6 +233,18 @@ def sign_parts(color: str, style: int) -> list[Part]:
             _box(0.008, hw, hh, 0.008, 0, z, COLORS[color], collide=False)]
 
 
+# a kerb's (half depth, half height), m: 8 cm high, under the LiDAR's plane (0.193 m), so that the
+# camera sees a niche's floor only from close by (from the room's axis, 1.7 m off, it hides all
+# but the back 10 cm of the floor behind it)
+KERB_HALF = (0.03, 0.04)
+
+
+def kerb_parts(half_width: float) -> list[Part]:
+    """A low kerb across a niche's mouth (local +x into the room), ``half_width`` along it."""
+    hd, hh = KERB_HALF
+    return [_box(hd, half_width, hh, 0, 0, hh, (0.78, 0.76, 0.72))]
+
+
 def item_parts(item: Item) -> list[Part]:
     builders = {
         "desk": lambda it: desk_parts(it.style),
@@ -246,6 +259,7 @@ def item_parts(item: Item) -> list[Part]:
         "wardrobe": lambda it: wardrobe_parts(),
         "poster": lambda it: poster_parts(it.color or "orange"),
         "sign": lambda it: sign_parts(it.color or "orange", it.style),
+        "kerb": lambda it: kerb_parts(NICHE_HALF_W),
     }
     if item.kind not in builders:
         raise ValueError(f"item {item.name!r}: kind must be one of {sorted(builders)}, "
