@@ -6,7 +6,8 @@
 Two network namespaces joined by a veth pair stand for the two hosts: the robot host (router,
 bridge with the ros2 backend, and a stand-in TurtleBot 4: the MuJoCo room driven by the cmd_vel
 it receives, publishing camera, odometry and the LiDAR scan as CDR, stopping by itself when
-cmd_vel falls silent for ``BASE_TIMEOUT_S`` like a Create 3 base) and the GPU host (world model, policy, selector).
+cmd_vel falls silent for ``BASE_TIMEOUT_S`` like a Create 3 base) and the GPU host (world model,
+policy, selector).
 Everything runs over mTLS through the router with the shipped default-deny ACL
 (``deploy/tls-*.json5``, certificates from ``aifnav certs``).
 
