@@ -343,8 +343,11 @@ def test_a_kidnapped_trial_goes_on_in_the_bridges_new_episode(bridged, tmp_path)
     assert after.any() and (~after).any()  # decisions before the kidnap and after it
     # the first decision after it starts where the robot was put down, not where it was: the
     # new episode's step 0 is trial step 18 (after the step in the air), and the selector may
-    # take a step or two to see the bridge's episode (at most 0.06 m a step)
+    # take a few steps to see the bridge's episode (on a busy machine up to 6 were seen), the
+    # robot moving at most 0.06 m a step meanwhile
     first = int(np.argmax(after))
-    assert 18 <= steps[first] <= 22, steps
-    assert np.hypot(*(poses[first][:2] - np.asarray(spec["kidnap_pose"][:2]))) < 0.3
+    assert 18 <= steps[first] <= 30, steps
+    put, here = np.asarray(spec["kidnap_pose"][:2]), poses[first][:2]
+    assert np.hypot(*(here - put)) < 0.1 + 0.06 * (steps[first] - 18)
+    assert np.hypot(*(here - put)) < np.hypot(*(here - poses[first - 1][:2]))  # not the old
     assert (tmp_path / "table-main-kidnap16.md").exists()
