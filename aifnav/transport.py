@@ -7,6 +7,7 @@ The flags are those of the Zenoh examples: ``--mode --connect --listen --config`
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -50,8 +51,6 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
                    help="link lease this session advertises: a peer that stops answering (frozen, "
                         "unplugged) is dropped after it (default %(default)s ms; a value set in "
                         "--config wins over this default)")
-
-
     g.add_argument("--nice", type=int, default=presets.SERVICE_NICE,
                    help="scheduling niceness of a service or router process (default "
                         "%(default)s; below the one it starts with needs root or CAP_SYS_NICE, "
@@ -61,24 +60,19 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
 def apply_nice(nice: int) -> int:
     """Every thread of this process to niceness ``nice`` (Linux's nice is per thread: setting
     only the calling one would leave the threads already started, e.g. by an import, behind);
-    returns the niceness it runs at. Not allowed to raise its priority, it keeps the one it has."""
+    returns the niceness it runs at. Not allowed to raise its priority, it keeps the one it has
+    (all its threads have it: the first refusal comes before any change)."""
     now = os.getpriority(os.PRIO_PROCESS, 0)
     if nice == now:
         return now
     try:
         for tid in os.listdir("/proc/self/task"):
-            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+            with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+                os.setpriority(os.PRIO_PROCESS, int(tid), nice)
     except PermissionError:
         log.info("runs at nice %d: nice %d needs root or CAP_SYS_NICE (the systemd units set "
                  "Nice=)", now, nice)
-        for tid in os.listdir("/proc/self/task"):  # none half done
-            try:
-                os.setpriority(os.PRIO_PROCESS, int(tid), now)
-            except (PermissionError, ProcessLookupError):
-                pass
         return now
-    except (FileNotFoundError, ProcessLookupError):  # no /proc, or a thread that just ended
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
     return nice
 
 

@@ -73,10 +73,15 @@ PATTERNS: dict[int, Pattern] = {
 START_PATTERNS = (1, 2, 3, 4, 5, 6)
 GOAL_PATTERNS = (7, 8, 9)
 
-CASES: list[Case] = [
-    Case(case_id=i + 1, start=s, goal=g, exploration=PATTERNS[s].role == "wall")
-    for i, (s, g) in enumerate((s, g) for s in START_PATTERNS for g in GOAL_PATTERNS)
-]
+
+def _cases(first_id: int, patterns: dict[int, Pattern], starts: tuple[int, ...],
+           goals: tuple[int, ...]) -> list[Case]:
+    """Every start × goal, numbered from ``first_id``; a start facing the wall is an Exp case."""
+    return [Case(case_id=first_id + i, start=s, goal=g, exploration=patterns[s].role == "wall")
+            for i, (s, g) in enumerate((s, g) for s in starts for g in goals)]
+
+
+CASES: list[Case] = _cases(1, PATTERNS, START_PATTERNS, GOAL_PATTERNS)
 
 # The held-out case set ``main-b`` (issue 20): the same structure — three start locations in
 # front of the three chair-lined walls, each facing the wall (aliased) and the interior, and
@@ -100,10 +105,7 @@ PATTERNS_B: dict[int, Pattern] = {
 }
 START_PATTERNS_B = (10, 11, 12, 13, 14, 15)
 GOAL_PATTERNS_B = (16, 17, 18)
-CASES_B: list[Case] = [
-    Case(case_id=19 + i, start=s, goal=g, exploration=PATTERNS_B[s].role == "wall")
-    for i, (s, g) in enumerate((s, g) for s in START_PATTERNS_B for g in GOAL_PATTERNS_B)
-]
+CASES_B: list[Case] = _cases(19, PATTERNS_B, START_PATTERNS_B, GOAL_PATTERNS_B)
 # The aliased setting (issue 21), in the aliased room (``layout.aliased_items``: its two halves
 # alike to camera and LiDAR but for the cue, the poster and mat in the south recess). The same
 # structure: three start locations, each at a heading whose view equals its twin's (aliased:
@@ -124,11 +126,8 @@ PATTERNS_ALIASED: dict[int, Pattern] = {
 }
 START_PATTERNS_ALIASED = (19, 20, 21, 22, 23, 24)
 GOAL_PATTERNS_ALIASED = (25, 26, 27)
-CASES_ALIASED: list[Case] = [
-    Case(case_id=37 + i, start=s, goal=g, exploration=PATTERNS_ALIASED[s].role == "wall")
-    for i, (s, g) in enumerate((s, g) for s in START_PATTERNS_ALIASED
-                               for g in GOAL_PATTERNS_ALIASED)
-]
+CASES_ALIASED: list[Case] = _cases(37, PATTERNS_ALIASED, START_PATTERNS_ALIASED,
+                                   GOAL_PATTERNS_ALIASED)
 # The signpost setting (issue 21, ``aliased-sign``), in the signpost room
 # (``layout.aliased_sign_items``), where exploring must pay. Its cues are seen only from within
 # about 1 m, so an Exp start and a NoExp start cannot share a place as in the paper: three start
@@ -162,10 +161,7 @@ PATTERNS_SIGN: dict[int, Pattern] = {
 }
 START_PATTERNS_SIGN = (28, 29, 30, 31, 32, 33)
 GOAL_PATTERNS_SIGN = (34, 35, 36)
-CASES_SIGN: list[Case] = [
-    Case(case_id=55 + i, start=s, goal=g, exploration=PATTERNS_SIGN[s].role == "wall")
-    for i, (s, g) in enumerate((s, g) for s in START_PATTERNS_SIGN for g in GOAL_PATTERNS_SIGN)
-]
+CASES_SIGN: list[Case] = _cases(55, PATTERNS_SIGN, START_PATTERNS_SIGN, GOAL_PATTERNS_SIGN)
 # every case set by the name eval nav's --setting gives it, and the room variant it runs in
 CASE_SETS: dict[str, list[Case]] = {"main": CASES, "main-b": CASES_B, "aliased": CASES_ALIASED,
                                     "aliased-sign": CASES_SIGN}

@@ -149,21 +149,23 @@ class Ros2Backend:
     def on_tf_static(self, payload: bytes) -> None:
         """``/tf_static``: its edges join the static tree (a publisher latches only its own)."""
         edges = ros_msgs.decode_tf(payload, distro=self.distro)
-        with self._lock:
-            before = dict(self._tf_static)
-        self._keep(self._tf_static, edges, "/tf_static")
-        with self._lock:
-            self._tf_static_changed |= self._tf_static != before
+        if self._keep(self._tf_static, edges, "/tf_static"):
+            with self._lock:
+                self._tf_static_changed = True
 
-    def _keep(self, tree: dict, edges: list[protocol.Transform], topic: str) -> None:
+    def _keep(self, tree: dict, edges: list[protocol.Transform], topic: str) -> bool:
+        """``edges`` into ``tree``, the latest of an edge winning; whether any edge changed."""
         with self._lock:
             new = {(e.parent, e.child) for e in edges} - tree.keys()
             if len(tree) + len(new) > protocol.MAX_TF_TRANSFORMS:
                 raise protocol.ProtocolError(
                     f"{topic}: {len(tree) + len(new)} edges exceeds the cap "
                     f"{protocol.MAX_TF_TRANSFORMS} (new: {sorted(new)[:3]}...)")
+            changed = False
             for e in edges:
+                changed |= tree.get((e.parent, e.child)) != e
                 tree[e.parent, e.child] = e
+            return changed
 
     def take_tf(self) -> list[protocol.Transform]:
         """The latest ``/tf`` transform of each edge heard since the last call."""

@@ -607,8 +607,8 @@ class Selector:
                              if not self.obs else "lockstep (an evaluation: no faults)")
                 return False
             cut.resumable = False  # once
-            rest, why = resume.remainder(cut.actions, cut.start, cut.last_step,
-                                         time.monotonic() - cut.done_at, cut.odom,
+            age = time.monotonic() - cut.done_at
+            rest, why = resume.remainder(cut.actions, cut.start, cut.last_step, age, cut.odom,
                                          _odom(self.obs[-1]), self.cfg.dt)
             if rest is None:
                 log.info("plan %s not resumed: %s", cut.plan_id, why)
@@ -618,7 +618,6 @@ class Selector:
                                  stop_on_bump=self.planning.stop_on_bump)
             self.pub_plan.put(plan.encode())
             self.outstanding = Outstanding(plan.plan_id, len(rest), time.monotonic(), rest)
-            age = time.monotonic() - cut.done_at
         log.warning("plan %s resumed as %s: its last %d steps, %.1f s after the fault cut it",
                     cut.plan_id, plan.plan_id, len(rest), age)
         self._set_report(status="ok", reason=f"resumed plan {cut.plan_id} after a fault",
