@@ -44,6 +44,10 @@ class EfeSection(_Section):
 
     mode: Literal["full", "only-extrinsic", "only-epistemic"] = Field(
         "full", description="G = -epistemic + precision * extrinsic (full), or one term alone")
+    epistemic: Literal["lower-kl", "higher-kl"] = Field(
+        "lower-kl", description="the epistemic value: the paper's lower-level KL on imagined "
+                                "frames re-encoded (decode -> encode every step), or the slow "
+                                "level's KL on latents alone (no frame decoded; imagine.py)")
     bump_term: bool = Field(
         True, description="add the bump modality's term when the world model answers one; "
                           "false: the paper's two-term EFE whatever the model")
@@ -234,6 +238,9 @@ METHODS: dict[str, dict] = {
     # the paper's two-term EFE on the outcome model's f: the bump term left out of G
     "outcome-nobump": _with(_OUTCOME, {"efe": {"bump_term": False}}),
     "outcome-extrinsic-nobump": _with(_OUTCOME, _EXTRINSIC, {"efe": {"bump_term": False}}),
+    # the epistemic value on latents alone (issues 21, 24): the slow level's KL along an
+    # open-loop rollout, no frame decoded (imagine.py)
+    "outcome-higher-kl": _with(_OUTCOME, {"efe": {"epistemic": "higher-kl"}}),
     # replanning every 16 steps in place of the paper's T_a = 32
     "outcome-replan16": _with(_OUTCOME, {"planning": {"execute": 16}}),
     # the outcome model from data a robot collects by itself (issue 20): roaming only (round

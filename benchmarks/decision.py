@@ -32,7 +32,12 @@ after its timed decisions, while the others wait.
 - ``new, stride 4``: the named option ``step_stride=4`` (a world model stepping every 4 control
   steps, ``aifnav/models/worldmodel/stride.py``): 16 imagined steps for a 64-step candidate;
 - ``new, bf16``: the named option ``Engine(bf16=True)`` (``serve worldmodel --bf16``): the chain
-  in bfloat16, which changes the numbers (by less than another seed does, ``chain.py``).
+  in bfloat16, which changes the numbers (by less than another seed does, ``chain.py``);
+- ``new, outcome, higher-kl``: the named option ``efe.epistemic = "higher-kl"``: the slow
+  level's KL along an open-loop latent rollout, no frame decoded (``imagine.py``);
+- ``new, outcome, only extrinsic``: G without an epistemic term on the outcome model: the
+  world model skips the rollout (``Engine(epistemic=None)``);
+- ``default``: the default method (``aifnav.method.DEFAULT_METHOD``) as the services run it.
 
 Speed options for a GPU, each a flag so they are measured against the plain run
 (``benchmarks/gpu.sh`` runs them side by side): ``--tf32`` (TF32 matmuls and convolutions),
@@ -65,6 +70,18 @@ class Variant(NamedTuple):
     stride: int = 1
     outcome: bool = False  # an outcome model answers the extrinsic and bump terms
     bf16: bool = False  # the engine's chain in bfloat16 (Engine(bf16=True), an option)
+    epistemic: str | None = "lower-kl"  # Engine(epistemic=...): the rollout's value, or none
+    mode: str = "full"  # efe.combine's mode
+
+
+def default_variant() -> Variant:
+    """The default method (``method.DEFAULT_METHOD``) as the world-model service runs it
+    (``services/worldmodel/service.py:load_engine``)."""
+    cfg = method.resolve()
+    outcome = cfg.world_model.outcome is not None
+    skip = cfg.efe.mode == "only-extrinsic" and outcome
+    return Variant(True, True, True, stride=1, outcome=outcome, bf16=cfg.world_model.bf16,
+                   epistemic=None if skip else cfg.efe.epistemic, mode=cfg.efe.mode)
 
 
 VARIANTS = {
@@ -74,6 +91,12 @@ VARIANTS = {
     "new, outcome": Variant(True, True, True, outcome=True),
     "new, stride 4": Variant(True, True, True, stride=4),
     "new, bf16": Variant(True, True, True, bf16=True),
+    # the epistemic value on latents (efe.epistemic higher-kl): no frame decoded
+    "new, outcome, higher-kl": Variant(True, True, True, outcome=True, epistemic="higher-kl"),
+    # only extrinsic with the outcome model: no rollout at all
+    "new, outcome, only extrinsic": Variant(True, True, True, outcome=True, epistemic=None,
+                                            mode="only-extrinsic"),
+    "default": default_variant(),
 }
 
 

@@ -86,7 +86,8 @@ def setup(name: str, v, preset: str, device: torch.device) -> Setup:
     if v.engine:
         outcome = (OutcomeModel(OutcomeConfig(feature_dim=feature.cfg.out_dim)).to(device)
                    if v.outcome else None)
-        engine = Engine(wm, feature, device, outcome=outcome, chain=v.chain, bf16=v.bf16)
+        engine = Engine(wm, feature, device, outcome=outcome, chain=v.chain, bf16=v.bf16,
+                        epistemic=v.epistemic)
     return Setup(name, v, wm, feature, policy, engine)
 
 
@@ -147,7 +148,7 @@ def _decision(s: Setup, M: int, N: int, device: torch.device, seed: int, autocas
                                     frames=frames if s.variant.outcome else None)
     sync(device)
     t2 = time.perf_counter()
-    G = efe.combine(epi, ext, 0, "full")
+    G = efe.combine(epi, ext, 0, s.variant.mode)
     efe.select(G)
     t3 = time.perf_counter()
     times["propose"], times["efe"], times["select"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3, \

@@ -29,8 +29,10 @@ def setup(kind: str):
     return model, feat, b, cands, goal
 
 
-def loop_reference(model, feat, belief, cands, goal, M, N, noise):
-    """One rollout at a time, batch 1: the definition the batched code must reproduce."""
+def loop_reference(model, feat, belief, cands, goal, M, N, noise, epistemic="lower-kl"):
+    """One rollout at a time, batch 1: the definition the batched code must reproduce. The
+    paper's term filters each imagined frame; ``higher-kl`` is the slow level's KL along an
+    open-loop rollout (imagine.py)."""
     n, steps, _ = cands.shape
     epi = torch.zeros(n, steps, dtype=torch.float64)
     ext = torch.zeros(n, steps, dtype=torch.float64)
@@ -39,14 +41,18 @@ def loop_reference(model, feat, belief, cands, goal, M, N, noise):
             for j in range(N):
                 b = belief
                 for t in range(steps):
-                    pred, prior, _ = model.predict(b, cands[i:i + 1, t],
-                                                   noise_h=noise.h[t, m][None])
-                    s_hat = sample_st(prior, noise.prior[t, m, j][None])
-                    o = model.decode(pred._replace(s_l=s_hat)).clamp(0, 1)
-                    post = model.posterior(pred, model.encode(o))
-                    epi[i, t] += float(kl_categorical(post, prior)[0]) / (M * N)
+                    pred, prior, extra = model.predict(b, cands[i:i + 1, t],
+                                                       noise_h=noise.h[t, m][None])
+                    imagined = pred._replace(s_l=sample_st(prior, noise.prior[t, m, j][None]))
+                    o = model.decode(imagined).clamp(0, 1)
                     ext[i, t] += float(feature_mse(feat(o), goal[None])[0]) / (M * N)
-                    b = pred._replace(s_l=sample_st(post, noise.post[t, m, j][None]))
+                    if epistemic == "higher-kl":
+                        kl, b = kl_categorical(extra["post_h"], extra["prior_h"]), imagined
+                    else:
+                        post = model.posterior(pred, model.encode(o))
+                        kl = kl_categorical(post, prior)
+                        b = pred._replace(s_l=sample_st(post, noise.post[t, m, j][None]))
+                    epi[i, t] += float(kl[0]) / (M * N)
     return epi, ext
 
 
@@ -63,6 +69,26 @@ def test_batched_efe_equals_the_loop(kind):
     torch.testing.assert_close(epi, epi_ref, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(ext, ext_ref, rtol=1e-9, atol=1e-9)
     assert torch.all(epi >= 0) and torch.all(ext >= 0)
+
+
+def test_higher_kl_equals_its_loop_and_differs_from_the_papers_term():
+    model, feat, b, cands, goal = setup("mtrssm")
+    M, N = 2, 3
+    noise = draw_noise(model, cands.shape[1], M, N, torch.Generator().manual_seed(5),
+                       torch.float64)
+    epi, ext = efe_terms(model, feat, b, cands, goal, M, N, noise=noise, epistemic="higher-kl")
+    with torch.no_grad():
+        epi_ref, ext_ref = loop_reference(model, feat, b, cands, goal, M, N, noise,
+                                          "higher-kl")
+        paper, _ = loop_reference(model, feat, b, cands, goal, M, N, noise)
+    torch.testing.assert_close(epi, epi_ref, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(ext, ext_ref, rtol=1e-9, atol=1e-9)
+    assert torch.all(epi >= 0) and not torch.allclose(epi, paper)
+    with pytest.raises(ValueError, match="one level"):
+        rssm = setup("rssm")
+        efe_terms(*rssm, 1, 1, epistemic="higher-kl")
+    with pytest.raises(ValueError, match="epistemic must be one of"):
+        efe_terms(model, feat, b, cands, goal, 1, 1, epistemic="upper")
 
 
 def test_same_seed_same_terms_and_equal_candidates_equal_terms():

@@ -156,3 +156,28 @@ def test_a_stricter_bump_preference_rescores_the_same_predicted_bump():
     with pytest.raises(ValueError, match="bump_preference"):
         Engine.load(*args, device="cpu", outcome=root / "outcome", bump_preference=1.5)
 
+
+
+def test_the_engines_epistemic_options_leave_the_outcome_terms_alone():
+    """With an outcome model: ``higher-kl`` changes only the epistemic term; None (a G
+    without one) skips the rollout and answers zeros there, the outcome terms unchanged."""
+    from worldmodel_util import tiny_engine
+
+    base = tiny_engine()
+    f = base.feature_net
+    out = _outcome(f.cfg.out_dim)
+    rgb = [np.zeros((240, 320, 3), np.uint8), np.full((240, 320, 3), 128, np.uint8)]
+    cands = np.random.default_rng(0).uniform(-0.3, 0.3, (3, 6, 2)).astype(np.float32)
+    terms = {}
+    for epi in ("lower-kl", "higher-kl", None):
+        engine = Engine(base.model, f, torch.device("cpu"), outcome=out, epistemic=epi)
+        terms[epi] = engine.efe(engine.initial(), cands, engine.feature(rgb[1]), 2, 2, seed=3,
+                                frames=rgb, with_bump=True)
+    for epi in ("higher-kl", None):
+        for k in (1, 2):  # extrinsic, bump: the outcome model's, whatever the epistemic
+            np.testing.assert_allclose(terms[epi][k], terms["lower-kl"][k], rtol=1e-6)
+    assert not np.allclose(terms["higher-kl"][0], terms["lower-kl"][0])
+    assert (terms["higher-kl"][0] >= 0).all() and not (terms["higher-kl"][0] == 0).all()
+    assert (terms[None][0] == 0).all() and terms[None][0].shape == (3, 6)
+    with pytest.raises(ValueError, match="needs an outcome model"):
+        Engine(base.model, f, torch.device("cpu"), epistemic=None)

@@ -19,7 +19,7 @@ from aifnav.models.checkpoint import load_feature, load_outcome, load_world_mode
 from aifnav.models.memory import retain_freed_memory
 from aifnav.models.worldmodel.belief import Belief
 from aifnav.models.worldmodel.chain import Chain, bf16_chain
-from aifnav.models.worldmodel.imagine import EfeJob, draw_noise, efe_terms_batch
+from aifnav.models.worldmodel.imagine import EPISTEMIC, EfeJob, draw_noise, efe_terms_batch
 from aifnav.models.worldmodel.outcome import outcome_terms
 from aifnav.models.worldmodel.stride import (
     StridedBelief,
@@ -84,12 +84,16 @@ class Engine:
     start) also keeps freed memory in the process (``aifnav/models/memory.py``), so the
     rollout's per-step maps are not page-faulted in anew every step. ``bf16`` (an option, off):
     that chain autocast to bfloat16 (``chain.bf16_chain``), which changes the numbers.
+    ``epistemic``: the rollout's epistemic value (``imagine.EPISTEMIC``, the method's
+    ``efe.epistemic``); None: none is computed, for a method whose G has no epistemic term and
+    whose extrinsic and bump terms the outcome model answers (the rollout is then skipped, its
+    epistemic values returned as zeros, unless a call asks for imagined frames).
     """
 
     def __init__(self, model: torch.nn.Module, feature: torch.nn.Module,
                  device: torch.device, channels_last: bool = True,
                  outcome: torch.nn.Module | None = None, chain: bool = True,
-                 bf16: bool = False) -> None:
+                 bf16: bool = False, epistemic: str | None = "lower-kl") -> None:
         fmt = torch.channels_last if channels_last else torch.contiguous_format
         self.model = model.to(device, memory_format=fmt).eval()
         self.feature_net = feature.to(device, memory_format=fmt).eval()
@@ -105,11 +109,18 @@ class Engine:
         # the outcome model (outcome.py, an option): when set, the extrinsic and bump terms are
         # read from it and the world model answers the epistemic term
         self.outcome = None if outcome is None else outcome.to(device).eval()
+        if epistemic is None and self.outcome is None:
+            raise ValueError("epistemic None needs an outcome model: without one the rollout "
+                             "answers the extrinsic term")
+        if epistemic is not None and epistemic not in EPISTEMIC:
+            raise ValueError(f"epistemic must be one of {EPISTEMIC} or None, got {epistemic!r}")
+        self.epistemic = epistemic
 
     @classmethod
     def load(cls, checkpoint: str | Path, feature: str | Path, device: str = "auto",
              threads: int = 0, outcome: str | Path | None = None, bf16: bool = False,
-             bump_preference: float | None = None) -> Engine:
+             bump_preference: float | None = None,
+             epistemic: str | None = "lower-kl") -> Engine:
         """``bump_preference``: p(bump | C) in place of the checkpoints' (the world model's bump
         head and the outcome model's): a preference of the agent, not a learned weight."""
         if threads > 0:
@@ -130,7 +141,7 @@ class Engine:
             for m in (model, out):
                 if m is not None and hasattr(m.cfg, "bump_preference"):
                     m.cfg = m.cfg.model_copy(update={"bump_preference": bump_preference})
-        return cls(model, f, dev, outcome=out, bf16=bf16)
+        return cls(model, f, dev, outcome=out, bf16=bf16, epistemic=epistemic)
 
     def _image(self, rgb: np.ndarray) -> torch.Tensor:
         return image_tensor(rgb, self.hw, self.device)
@@ -200,11 +211,16 @@ class Engine:
         if outcome and any(not c.frames for c in calls):
             raise ValueError("EfeRequest: the outcome model needs an observation first, "
                              "got none this episode")
-        # with an outcome model the world model answers the epistemic term only: its f and bump
-        # passes would be thrown away
-        results = efe_terms_batch(self.model, self.feature_net, list(jobs),
-                                  with_bump=not outcome, with_extrinsic=not outcome,
-                                  chain=self.chain, keep=keep)
+        if self.epistemic is None and keep is None:  # nothing of the rollout is read
+            results = [(torch.zeros(j.candidates.shape[:2], device=self.device),) * 2 + (None,)
+                       for j in jobs]
+        else:
+            # with an outcome model the world model answers the epistemic term only: its f and
+            # bump passes would be thrown away
+            results = efe_terms_batch(self.model, self.feature_net, list(jobs),
+                                      with_bump=not outcome, with_extrinsic=not outcome,
+                                      chain=self.chain, keep=keep,
+                                      epistemic=self.epistemic or "lower-kl")
         out = []
         for call, terms, (p, steps, pending) in zip(calls, results, spans, strict=True):
             got = tuple(None if x is None else

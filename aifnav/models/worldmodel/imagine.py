@@ -22,6 +22,14 @@ sampling noise, so differences in G come from the actions, not from luck (two eq
 equal EFE). Sampling is by inverse CDF from these uniforms (``belief.sample_st``), which is what
 lets a per-candidate, per-sample loop reproduce the batch exactly (tests/test_imagine.py).
 
+``epistemic = "higher-kl"`` (a named option of the method, ``efe.epistemic``; issues 21, 24):
+the epistemic value of step τ is the slow level's KL[q^h(s^h | d^h_τ, z^l_{τ-1}) ‖ p^h(s^h |
+d^h_τ)], what the fast state the candidate leads to says about the place variable beyond its own
+prior, and the rollout is open loop (ŝ^l ~ p^l propagated, as ``belief.imagine_step``): steps (5)
+and (6) are not computed, so no frame is decoded unless the extrinsic term reads f(ô). The
+paper's term (``"lower-kl"``) needs decode → re-encode at every step: at the cpu preset nearly
+all of a decision (``results/decision``).
+
 With ``extrinsic_source = "head"`` (an option, ``overshoot.py``) the extrinsic term reads the
 feature head of the imagined state, MSE(head(z_τ), f(o_g)), instead of f(ô_τ); the epistemic term
 is unchanged. For a one-level RSSM, steps (1)–(2) do not exist; the higher noise is zero-width
@@ -39,6 +47,9 @@ import torch
 from aifnav.models.worldmodel.belief import Belief, kl_categorical, sample_st
 from aifnav.models.worldmodel.bump import bump_surprise
 from aifnav.models.worldmodel.chain import ChainFn, plain_chain
+
+# the epistemic values a rollout computes (method.EfeSection.epistemic)
+EPISTEMIC = ("lower-kl", "higher-kl")
 
 
 class EFENoise(NamedTuple):
@@ -94,7 +105,7 @@ def _check_job(model, job: EfeJob) -> None:
 def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
               goal_feature: torch.Tensor, M: int, N: int,
               generator: torch.Generator | None = None, noise: EFENoise | None = None,
-              with_bump: bool = False) -> tuple[torch.Tensor, ...]:
+              with_bump: bool = False, epistemic: str = "lower-kl") -> tuple[torch.Tensor, ...]:
     """Epistemic and extrinsic terms of eq. EFE_sample, averaged over the M × N samples.
 
     belief: batch 1, the posterior after o_t; candidates (n, T_F, 2) future actions,
@@ -102,14 +113,15 @@ def efe_terms(model, feature, belief: Belief, candidates: torch.Tensor,
     goal_feature (D,) = f(o_g).
     Returns (epistemic (n, T_F), extrinsic (n, T_F)); ``with_bump`` adds a third, the bump
     modality's expected surprise under its preference (n, T_F) (``bump.py``), or None for a model
-    without a bump head.
+    without a bump head. ``epistemic``: one of :data:`EPISTEMIC` (the module docstring).
     """
     job = EfeJob(belief, candidates, goal_feature, M, N, noise)
     _check_job(model, job)
     if noise is None:
         noise = draw_noise(model, candidates.shape[1], M, N, generator, belief.d_l.dtype,
                            belief.d_l.device)
-    out = efe_terms_batch(model, feature, [job._replace(noise=noise)], with_bump)[0]
+    out = efe_terms_batch(model, feature, [job._replace(noise=noise)], with_bump,
+                          epistemic=epistemic)[0]
     return out if with_bump else out[:2]
 
 
@@ -123,7 +135,8 @@ def _rows(u: torch.Tensor, n: int, m: int, k: int) -> torch.Tensor:
 @torch.no_grad()
 def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
                     with_extrinsic: bool = True, chain: ChainFn | None = None,
-                    keep: list[list[int]] | None = None) -> list[tuple[torch.Tensor, ...]]:
+                    keep: list[list[int]] | None = None, epistemic: str = "lower-kl"
+                    ) -> list[tuple[torch.Tensor, ...]]:
     """The EFE terms of several requests (several robots) in one batched rollout.
 
     Every job keeps its own belief, goal, M × N and noise, so each result equals
@@ -138,8 +151,14 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
     whose imagined frames ô_τ (5) to return, of each candidate's first sample (m = 0, j = 0);
     each result then has a fourth element, (n, len(keep[i]), 3, H, W) in [0, 1]. The frames
     are decoded again for those rows by ``model.decode`` (a view's frames, not a term: equal to
-    the chain's ô up to float rounding, and only n rows at len(keep) steps).
+    the chain's ô up to float rounding, and only n rows at len(keep) steps). ``epistemic``: one
+    of :data:`EPISTEMIC` (the module docstring).
     """
+    if epistemic not in EPISTEMIC:
+        raise ValueError(f"epistemic must be one of {EPISTEMIC}, got {epistemic!r}")
+    if epistemic == "higher-kl" and not hasattr(model, "f_h"):
+        raise ValueError(f"epistemic 'higher-kl' is the slow level's KL: world model "
+                         f"{model.cfg.kind!r} has one level (use mtrssm)")
     if not jobs:
         return []
     for job in jobs:
@@ -176,6 +195,7 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
     from_head = model.cfg.extrinsic_source == "head"
     chain = chain or plain_chain(model, feature)
     decoded_f = with_extrinsic and not from_head
+    closed = epistemic == "lower-kl"  # the rollout filters its own imagined frames
     bumps = model.bump_head is not None and with_bump
     per_row = torch.zeros(3 if bumps else 2, batch, steps, dtype=dtype, device=device)
     if keep is not None and len(keep) != len(jobs):
@@ -191,11 +211,15 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
         r = active[t]
         if r < b.batch:
             b = b.index(slice(0, r))
-        pred, prior_l, _ = model.predict(b, acts[:r, t], noise_h=u_h[t, :r])     # (1)–(4)
+        pred, prior_l, extra = model.predict(b, acts[:r, t], noise_h=u_h[t, :r])  # (1)–(4)
         imagined = pred._replace(s_l=sample_st(prior_l, u_prior[t, :r]))
-        embed, f_hat = chain(imagined, decoded_f)                                # (5)
-        post_l = model.posterior(pred, embed)                                    # (6)
-        per_row[0, :r, t] = kl_categorical(post_l, prior_l)
+        if closed:
+            embed, f_hat = chain(imagined, decoded_f)                            # (5)
+            post_l = model.posterior(pred, embed)                                # (6)
+            per_row[0, :r, t] = kl_categorical(post_l, prior_l)
+        else:
+            per_row[0, :r, t] = kl_categorical(extra["post_h"], extra["prior_h"])
+            f_hat = chain(imagined, True)[1] if decoded_f else None
         if with_extrinsic:
             if from_head:
                 f_hat = model.feature_head(imagined.features())
@@ -211,7 +235,7 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
                 for slot, s in enumerate(keep[i]):
                     if s == t:
                         kept[i][slot] = frame
-        b = pred._replace(s_l=sample_st(post_l, u_post[t, :r]))
+        b = pred._replace(s_l=sample_st(post_l, u_post[t, :r])) if closed else imagined
     out: list = [None] * len(jobs)
     for k, i in enumerate(order):
         job = jobs[i]
