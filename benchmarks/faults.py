@@ -1,7 +1,10 @@
 """The fault suite (issue 10): how fast the robot is at zero, and plans come again, per fault.
 
     sudo python benchmarks/faults.py [--trials 3] [--faults selector:kill,link ...] [--out DIR]
-                                     [--busy 10]
+                                     [--busy 10] [--method NAME] [--M 1 --N 1]
+
+Every service runs the default method (``aifnav.method.DEFAULT_METHOD``, its sampling) unless
+``--method`` / ``--M`` / ``--N`` say otherwise, planning 8 steps ahead.
 
 Two network namespaces joined by a veth pair stand for the two hosts: the robot host (router,
 bridge with the ros2 backend, and a stand-in TurtleBot 4: the MuJoCo room driven by the cmd_vel
@@ -44,7 +47,7 @@ from pathlib import Path
 
 from idle import busy_loop
 
-from aifnav.method import resolve
+from aifnav.method import DEFAULT_METHOD, resolve
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
@@ -150,10 +153,11 @@ class Suite:
     def argv(self, name: str) -> list[str]:
         py = [sys.executable, "-m", "aifnav.cli"]
         a = self.args
-        # the paper's method at the suite's sizes, planning 8 steps ahead as on a real robot
-        the_method = ["--method", str(resolve("paper", overrides={
-            "sampling": {"M": a.M, "N": a.N, "candidates": a.candidates},
-            "planning": {"overlap": 8}}).write(self.run / "method.json")),
+        # the default method (or --method), planning 8 steps ahead as on a real robot
+        sampling = {k: v for k, v in (("M", a.M), ("N", a.N), ("candidates", a.candidates))
+                    if v is not None}
+        the_method = ["--method", str(resolve(a.method, overrides={
+            "sampling": sampling, "planning": {"overlap": 8}}).write(self.run / "method.json")),
             "--models", str(ROOT / "models")]
         c = ["--config", str(self.confs[name])]
         return {
@@ -414,9 +418,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hold", type=float, default=1.5, help="s a service stays frozen / cut")
     p.add_argument("--loopback", dest="netns", action="store_false",
                    help="no namespaces: everything on 127.0.0.1 (no link cut)")
-    p.add_argument("--M", type=int, default=1)
-    p.add_argument("--N", type=int, default=1)
-    p.add_argument("--candidates", type=int, default=8)
+    p.add_argument("--method", default=DEFAULT_METHOD,
+                   help="the method every service runs (default: the default method)")
+    p.add_argument("--M", type=int, default=None, help="default: the method's")
+    p.add_argument("--N", type=int, default=None, help="default: the method's")
+    p.add_argument("--candidates", type=int, default=None, help="default: the method's")
     p.add_argument("--goal", type=int, default=5, help="goal pattern")
     p.add_argument("--out", default=None)
     p.add_argument("--busy", type=int, default=0, help="busy processes beside the suite (load)")

@@ -1,7 +1,8 @@
 """One world-model service and one policy service serving a fleet over real Zenoh (issue 12):
 requests of several robots that arrive together go into one batched pass, each robot gets the
 numbers it would get alone, one robot's flood does not starve the others, and a bad request
-fails alone."""
+fails alone. ``benchmarks/fleet.py`` measures the fleet as it would run (issue 24): the default
+method, rendered frames, each robot's idle share."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from conftest import wait_alive
 from policy_util import serving
 from worldmodel_util import tiny_engine
 
-from aifnav import protocol, transport
+from aifnav import method, protocol, transport
 from aifnav.models.policy.config import model_config
 from aifnav.models.policy.registry import POLICIES
 from services.worldmodel.service import WorldModelService
@@ -229,3 +230,29 @@ def test_policy_serves_a_fleet_in_one_batched_pass_equal_to_each_robot_alone(zen
                                req.num_candidates, req.seed)
         assert got[k].candidates.shape == (2 + k, 66, 2)
         np.testing.assert_allclose(got[k].candidates, alone, rtol=1e-4, atol=1e-5)
+
+
+def test_idle_share_counts_every_step_with_no_plan_step_running():
+    from benchmarks.fleet import idle_share
+
+    # 2 idle at the window's start (cause before it), 3 waiting for a late plan, 2 after a stop
+    ids = [""] * 2 + ["a"] * 32 + [""] * 3 + ["b"] * 5 + ["stop-1"] + [""] * 2 + ["c"] * 5
+    assert idle_share(ids) == {"steps": 50, "idle_steps": 7, "idle_share": 7 / 50,
+                               "idle_waiting": 3, "idle_stopped": 2}
+    assert idle_share(["a"] * 10)["idle_share"] == 0.0
+    assert idle_share([])["idle_share"] == 1.0  # no step in the window: it did nothing
+
+
+def test_random_models_write_the_outcome_model_only_where_the_method_reads_one(tmp_path):
+    from aifnav.models import checkpoint
+    from benchmarks.fleet import random_models
+
+    cfg = method.resolve(method.DEFAULT_METHOD, "tiny")
+    assert cfg.world_model.outcome is not None  # the default method reads an outcome model
+    random_models("tiny", tmp_path / "default")
+    outcome = checkpoint.load_outcome(tmp_path / "default" / cfg.world_model.outcome)
+    feature = checkpoint.load_feature(tmp_path / "default" / cfg.world_model.feature)
+    assert outcome.cfg.feature_dim == feature.cfg.out_dim == 8  # the tiny f's
+    random_models("tiny", tmp_path / "paper", method.resolve("paper", "tiny"))
+    assert sorted(p.name for p in (tmp_path / "paper").iterdir()) == ["diffusion", "feature",
+                                                                      "mtrssm"]

@@ -4,12 +4,15 @@ and the report names them."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from aifnav import method
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -33,6 +36,15 @@ def test_gpu_script_runs_on_cpu_with_tiny_sizes(tmp_path):
     fleet = (out / "fleet-tiny" / "table.md").read_text()
     assert fleet.startswith("| robots | decisions/s") and "\n| 1 |" in fleet
     assert (out / "fleet-tiny" / "fleet.png").stat().st_size > 0
+    # with no --method and no --render the fleet runs what it would run: the default method on
+    # rendered frames, and the decisions say so (issue 24)
+    label = method.resolve(method.DEFAULT_METHOD, "tiny").label()
+    (row,) = json.loads((out / "fleet-tiny" / "fleet.json").read_text())
+    assert row["method"] == label and row["render"] is True and f"method {label}" in fleet
+    assert row["methods_seen"] == [label] and row["method_mismatch"] == [], row
+    assert "idle share, worst robot" in fleet
+    assert 0.0 <= row["idle"]["r0"]["idle_share"] <= 1.0 and row["idle"]["r0"]["steps"] > 0
+    assert row["idle_share_max"] == row["idle"]["r0"]["idle_share"]
     report = (out / "README.md").read_text()
     batch = (out / "batch-tiny.md").read_text()
     assert "| 2 |" in batch and "8 imagined steps" in batch

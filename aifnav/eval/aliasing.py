@@ -4,9 +4,10 @@ For each start location the belief is built from a few stationary frames at the 
 (aliased) and at the interior-facing (distinct) orientation; then one candidate — turning in place
 by 180° over T_F steps — is imagined and its epistemic value KL[q(s^l|d^l, ô) ‖ p(s^l|d^l)] is
 averaged over the rollout. The paper's claim: it is higher from the aliased views, where turning
-around tells the robot where it is.
+around tells the robot where it is. ``--epistemic higher-kl`` values the turn by the slow level's
+KL on latents instead (the method option ``efe.epistemic``, ``imagine.py``).
 
-    python -m aifnav.eval.aliasing --models models --out results/aliasing
+    python -m aifnav.eval.aliasing --models models --out results/aliasing [--epistemic higher-kl]
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 import torch
 
 from aifnav.models.worldmodel.engine import Engine
+from aifnav.models.worldmodel.imagine import EPISTEMIC
 from aifnav.paths import MODELS
 from aifnav.sim.patterns import PATTERNS
 from aifnav.sim.room import Room
@@ -38,11 +40,14 @@ def main() -> None:
     p.add_argument("--M", type=int, default=5)
     p.add_argument("--N", type=int, default=5)
     p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--epistemic", choices=EPISTEMIC, default="lower-kl",
+                   help="the epistemic value (method option efe.epistemic)")
     p.add_argument("--out", default="results/aliasing")
     args = p.parse_args()
     torch.set_num_threads(1)
     models = Path(args.models)
-    engine = Engine.load(models / args.model, models / "feature", "cpu")
+    engine = Engine.load(models / args.model, models / "feature", "cpu",
+                         epistemic=args.epistemic)
     room = Room()
     goal = engine.feature(np.zeros((240, 320, 3), np.uint8))  # unused by the epistemic term
     rows = []
@@ -63,8 +68,9 @@ def main() -> None:
     room.close()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    lines = [f"Epistemic value of a 180° turn in place ({args.model}, M×N = {args.M}×{args.N}, "
-             f"{args.seeds} seeds, belief from {args.observe} stationary frames)", "",
+    lines = [f"Epistemic value ({args.epistemic}) of a 180° turn in place ({args.model}, "
+             f"M×N = {args.M}×{args.N}, {args.seeds} seeds, belief from {args.observe} "
+             f"stationary frames)", "",
              "| location | wall-facing (aliased) | interior-facing (distinct) | ratio |",
              "|---|---|---|---|"]
     for loc in "ABC":
