@@ -267,9 +267,12 @@ METHODS: dict[str, dict] = {
     "belief-extrinsic": _with({"world_model": {"bound": "belief"}}, _EXTRINSIC),
 }
 
-# the best measured method (results/nav: 91.7 % in the main setting, the paper's 27.8 % here):
-# what the demo, eval nav and the systemd units run when none is named
-DEFAULT_METHOD = "outcome"
+# what the demo, eval nav and the systemd units run when none is named: the outcome model with
+# the epistemic value on latents. On the honest twin's main setting (36 trials each,
+# results/nav/honest) it reached 83.3 %, the paper's lower-level KL ("outcome") 88.9 % and only
+# extrinsic 75.0 %; its decision costs a fraction of "outcome"'s 1 s (results/decision), which a
+# fleet, a loaded host and recovery after a fault need (issues 23, 24)
+DEFAULT_METHOD = "outcome-higher-kl"
 DEFAULT_PRESET = "cpu"
 
 

@@ -7,7 +7,8 @@ A stack is every service in this process on two Zenoh peers: the sim bridge (loc
 model, the diffusion policy and the selector of method ``outcome`` at the cpu preset, with the
 committed models. Two, one each for the module: the recorded decisions need the cpu preset's
 M × N = 2 × 2; the repeated trials and the own-use recording, which compare a run with another
-run, take M × N = 1 × 1 (a quarter of the rollouts a decision)."""
+run, take M × N = 1 × 1 and 2 candidates in place of 8 (a sixteenth of the rollouts a decision:
+what makes two runs differ does not need eight)."""
 
 from __future__ import annotations
 
@@ -74,10 +75,14 @@ def stack():
         yield s
 
 
+SMALL = {"candidates": 2, "M": 1, "N": 1}
+
+
 @pytest.fixture(scope="module")
 def small_stack():
-    """M × N = 1 × 1: where a run is compared with another run, not with a recording."""
-    with _stack(resolve("outcome", overrides={"sampling": {"M": 1, "N": 1}})) as s:
+    """2 candidates, M × N = 1 × 1: where a run is compared with another run, not with a
+    recording."""
+    with _stack(resolve(overrides={"sampling": SMALL})) as s:  # the default method
         yield s
 
 
@@ -158,10 +163,11 @@ def test_collect_own_records_each_task_from_the_observations(small_stack, tmp_pa
     _, cfg, ep = small_stack
     parser = argparse.ArgumentParser()
     own.add_args(parser)
+    # the running selector's method: the small stack's
+    sampling = [a for k, v in SMALL.items() for a in (f"--sampling.{k}", str(v))]
     args = parser.parse_args(["--out", str(tmp_path / "own"), "--tasks", "1", "--max-steps",
                               "12", "--seed", "3", "--connect", ep, "--mode", "client",
-                              "--no-multicast-scouting", "--sampling.M", "1", "--sampling.N",
-                              "1"])  # the running selector's method: the small stack's
+                              "--no-multicast-scouting", *sampling])
     assert own.run(args) == 0
     ds = Dataset.open(tmp_path / "own-0")  # one shard: the one task
     (a, b), = ds.episodes  # one task, one episode: rows of frames 0 … 11
