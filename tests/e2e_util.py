@@ -17,8 +17,11 @@ def tiny_dataset(out: Path, episodes: int = 2, steps: int = 160, seed: int = 0) 
     from aifnav.sim.room import Room
 
     rng = np.random.default_rng(seed)
-    room = Room(seed=seed)
-    with DatasetWriter(out, [(120, 160), (60, 80)], has_pose_gt=True) as w:
+    sizes = [(120, 160), (60, 80)]
+    # rendered at the largest size stored, not the camera's 240 × 320: the software renderer's
+    # cost goes with the pixels (a quarter of them here), and nothing larger is kept
+    room = Room(seed=seed, camera_hw=sizes[0])
+    with DatasetWriter(out, sizes, has_pose_gt=True) as w:
         for _ in range(episodes):
             room.reset((2.8, 1.2, rng.uniform(-math.pi, math.pi)))
             w.begin_episode()

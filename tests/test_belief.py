@@ -76,8 +76,9 @@ def test_information_gain_counts_places_not_the_fine_pose():
 def lattice(tmp_path_factory):
     # a band across the room's middle that holds the aliased start and its twin, symmetric
     # about the centre, at 0.1 m (the only spacing whose grid is its own twin in a 4.7 × 6.3 m
-    # room: a coarser one favours one half of a twin pair)
-    return bl.ViewLattice.build("aliased", res=0.1, n_yaw=12, region=(0.9, 2.8, 3.8, 3.5),
+    # room: a coarser one favours one half of a twin pair); five rows, 0.15 m or more either
+    # side of both poses (y 3.1 and 3.2), as every cell is 12 renders: the setup's whole cost
+    return bl.ViewLattice.build("aliased", res=0.1, n_yaw=12, region=(0.9, 2.9, 3.8, 3.4),
                                 cache=tmp_path_factory.mktemp("lattice"))
 
 

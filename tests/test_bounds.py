@@ -283,8 +283,9 @@ def _nav_run(a, b, ep, kind, out, world_model: dict, *flags):
     return cfg
 
 
-# the belief bound on a coarse view lattice (the default one costs minutes to render)
-COARSE = {"belief_res": 0.5, "belief_headings": 8}
+# the belief bound on a coarse view lattice (the default one costs minutes to render; this
+# test checks the trial's plumbing, not the belief, and each heading is a render a cell)
+COARSE = {"belief_res": 0.5, "belief_headings": 4}
 
 
 @pytest.mark.parametrize("kind", ["random", "oracle", "render", "belief"])

@@ -17,7 +17,7 @@ import pytest
 import xxhash
 import zenoh
 import zenoh.ext as zx
-from conftest import Heartbeats
+from conftest import Heartbeats, wait_alive
 
 from aifnav import protocol, rmw_zenoh, ros_msgs, transport
 from services.robot_bridge.ros2 import Ros2Backend
@@ -77,6 +77,7 @@ class RmwZenohTurtleBot:
         self.graph_sub = self.session.liveliness().declare_subscriber(
             f"@ros2_lv/{domain}/**", self._on_graph, history=True)
         self.seq = 0
+        self.k = 0  # frames streamed: the k-th odometry says x = 0.1 k
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._stream, daemon=True)
 
@@ -110,6 +111,7 @@ class RmwZenohTurtleBot:
             self.put("odom", ros_msgs.encode_odometry(0.1 * k, 0.0, 0.2, stamp=time.time(),
                                                       distro="jazzy"))
             k += 1
+            self.k = k
             self.stop.wait(1 / 15)
 
     def commands_since(self, t0: float):
@@ -127,6 +129,21 @@ class RmwZenohTurtleBot:
         for d in (self.graph_sub, self.sub, *self.tokens, *self.pubs.values()):
             d.undeclare()
         self.session.close()
+
+
+def until(cond, timeout: float = 5.0):
+    """Poll ``cond`` until it is truthy (its value) or ``timeout`` s pass (its last value): the
+    test's own assertions then say what was wrong, as after a fixed sleep, without waiting out
+    a worst-case sleep every time."""
+    deadline = time.monotonic() + timeout
+    while not (value := cond()) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return value
+
+
+def _bridge_seen(bot: RmwZenohTurtleBot) -> bool:
+    """The robot sees the bridge's cmd_vel publisher token, its last ROS graph token."""
+    return any(t[5] == "MP" for t in bot.bridge_tokens())
 
 
 def _plan(v, w, steps, dt=0.2, pid="p1"):
@@ -156,7 +173,14 @@ def net(endpoint):
         if bot is not None:
             bot.thread.start()
             made.append(bot)
-        time.sleep(1.0)
+            # the graph is not the data path: the two peers also link directly, and for a
+            # moment after the tokens are seen a single message (one hazard) could be lost, so
+            # wait for an observation carrying odometry sent after the graph was complete
+            until(lambda: _bridge_seen(bot))
+            k = bot.k
+            until(lambda: obs and obs[-1].odom.x > 0.1 * k + 1e-6)
+        # the bridge's alive token comes after its plan and heartbeat subscribers
+        wait_alive(user, protocol.key_alive(protocol.DEFAULT_ROBOT, "bridge", "ros2"))
         return bot, bridge
 
     yield start, user, obs, endpoint
@@ -173,17 +197,26 @@ def net(endpoint):
 def test_observations_flow_and_a_plan_becomes_twists_on_the_exact_key(net):
     start, user, obs, _ = net
     bot, bridge = start()
-    time.sleep(0.5)
-    assert len(obs) >= 2
+    assert until(lambda: len(obs) >= 2)
     assert obs[-1].image.to_array().shape == (240, 320, 3)
     assert obs[-1].odom.x > 0 and abs(obs[-1].odom.yaw - 0.2) < 1e-6
     assert bridge.pub_cmd.cmd_key == f"0/cmd_vel/{TWIST}/{TWIST_HASH}" == bot.cmd_key
     t0 = time.monotonic()
+
+    def moving_in(cmds):
+        return [c for c in cmds if c[1] == pytest.approx(0.2) and c[2] == pytest.approx(-0.5)]
+
+    def tail_after_plan():
+        # the plan has ended and 10 commands (0.5 s at 20 Hz) have followed its last one
+        cmds = bot.commands_since(t0)
+        moving = moving_in(cmds)
+        return moving and len([c for c in cmds if c[0] > moving[-1][0]]) >= 10
+
     with Heartbeats(user, episode=0):  # the selector's dead-man heartbeat keeps the plan alive
         user.put(protocol.key_plan(), _plan(0.2, -0.5, steps=5))  # 1 s of plan
-        time.sleep(1.8)
+        until(tail_after_plan)
     cmds = bot.commands_since(t0)
-    moving = [c for c in cmds if c[1] == pytest.approx(0.2) and c[2] == pytest.approx(-0.5)]
+    moving = moving_in(cmds)
     assert len(moving) >= 10, cmds
     zeros = [c for c in cmds if c[0] > moving[-1][0]]
     assert zeros and all(c[1] == 0.0 and c[2] == 0.0 for c in zeros)
@@ -248,16 +281,23 @@ def test_cmd_vel_moves_to_the_type_hash_the_robot_declares(net):
     bot, bridge = start(bot_kw={"cmd_hash": other, "tokens": False})
     assert bridge.pub_cmd.cmd_key.endswith(TWIST_HASH)  # nothing declared yet: computed
     bot.declare_cmd_sub(other)
-    time.sleep(0.5)
+    until(lambda: bridge.pub_cmd.cmd_key.endswith(other))
     assert bridge.pub_cmd.cmd_key == f"0/cmd_vel/{TWIST}/{other}"
     t0 = time.monotonic()
+
+    def moving():
+        return [c for c in bot.commands_since(t0) if c[1] == pytest.approx(0.1)]
+
     with Heartbeats(user, episode=0):
-        user.put(protocol.key_plan(), _plan(0.1, 0.3, steps=3))
-        time.sleep(0.9)
-    moving = [c for c in bot.commands_since(t0) if c[1] == pytest.approx(0.1)]
-    assert len(moving) >= 5
-    mp = [t for t in bot.bridge_tokens() if t[5] == "MP"]
-    assert [t[11] for t in mp] == [other]  # the old publisher token is gone
+        user.put(protocol.key_plan(), _plan(0.1, 0.3, steps=3))  # 0.6 s of plan
+        until(lambda: len(moving()) >= 5)
+    assert len(moving()) >= 5
+
+    def mp_hashes():
+        return [t[11] for t in bot.bridge_tokens() if t[5] == "MP"]
+
+    until(lambda: mp_hashes() == [other])
+    assert mp_hashes() == [other]  # the old publisher token is gone
 
 
 def test_humble_namespace_and_domain(net):
@@ -270,15 +310,28 @@ def test_humble_namespace_and_domain(net):
         _, bridge = start(cfg_kw={"distro": "humble", "domain_id": 7, "namespace": "tb4"},
                           bot_first=False)
         assert bridge.pub_cmd.cmd_key == f"7/tb4/cmd_vel/{TWIST}/TypeHashNotSupported"
-        bot.put("image", ros_msgs.encode_image(np.zeros((60, 80, 3), np.uint8)))
-        bot.put("odom", ros_msgs.encode_odometry(1.5, 0.0, 0.0))
-        time.sleep(0.5)
+        until(lambda: _bridge_seen(bot))
+
+        def odom_heard():
+            return obs and obs[-1].odom.x == pytest.approx(1.5)
+
+        def send():
+            # sent until heard: the peers' links may still be settling (start, above)
+            bot.put("image", ros_msgs.encode_image(np.zeros((60, 80, 3), np.uint8)))
+            bot.put("odom", ros_msgs.encode_odometry(1.5, 0.0, 0.0))
+            return until(odom_heard, 0.3)
+
+        until(send)
         assert obs and obs[-1].odom.x == pytest.approx(1.5)
         t0 = time.monotonic()
+
+        def moved():
+            return any(c[1] == pytest.approx(0.15) for c in bot.commands_since(t0))
+
         with Heartbeats(user, episode=0):
-            user.put(protocol.key_plan(), _plan(0.15, 0.0, steps=2))
-            time.sleep(0.7)
-        assert any(c[1] == pytest.approx(0.15) for c in bot.commands_since(t0))
+            user.put(protocol.key_plan(), _plan(0.15, 0.0, steps=2))  # 0.4 s of plan
+            until(moved)
+        assert moved()
         (node,) = [t for t in bot.bridge_tokens() if t[5] == "NN"]
         assert node[1] == "7" and node[7] == "%tb4"
         (pub,) = [t for t in bot.bridge_tokens() if t[5] == "MP"]
@@ -292,6 +345,10 @@ def test_malformed_cdr_from_the_robot_is_dropped_and_counted(net, caplog):
     bot, bridge = start()
     before = bridge.backend.errors
     bot.put("hazard", b"\x00\x01\x00\x00garbage")
-    time.sleep(0.3)
+
+    def logged():
+        return any("HazardDetectionVector" in r.message for r in caplog.records)
+
+    until(lambda: bridge.backend.errors > before and logged())  # counted, then logged
     assert bridge.backend.errors == before + 1
-    assert any("HazardDetectionVector" in r.message for r in caplog.records)
+    assert logged()

@@ -113,14 +113,17 @@ def test_plan_moves_the_robot_as_unicycle_kinematics_say(sim_net):
 def test_plan_into_a_wall_counts_every_bump_and_stays_outside(sim_net):
     bridge, b, obs, lockstep = sim_net
     _reset(b, WALL)
-    _run_plan(b, [[0.3, 0.0]] * 20)  # 1.2 m towards a wall 0.8 m away
+    # 0.9 m towards a wall 0.8 m away: contact after about 0.63 m (step 11), then 4 steps that
+    # push on (in real time each step is 0.2 s of the test: no more of them than needed)
+    steps = 15
+    _run_plan(b, [[0.3, 0.0]] * steps)
     st = _state(b)
     # the bump reflex backs off each bump and the plan pushes again: a new bump every step or
     # so (tests/test_reflex.py), each one observation's collision and one in the state
     assert st.collisions > 1
     assert st.pose.y >= 0.17 - 0.005  # footprint radius from the wall at y = 0
     assert sum(o.collision for o in obs if o.episode == 1) == st.collisions
-    assert st.collisions <= st.pressed <= 20  # the steps from the first bump on
+    assert st.collisions <= st.pressed <= steps  # the steps from the first bump on
 
 
 def test_a_plan_that_stops_on_bump_ends_at_its_first_contact(sim_net):
