@@ -53,7 +53,7 @@ import numpy as np
 from tqdm import tqdm
 
 from aifnav import method, presets, protocol, transport
-from aifnav.eval.plan_runs import idle_causes, plan_arrivals, runs_of
+from aifnav.eval.plan_runs import bump_ends, idle_causes, plan_arrivals, runs_of
 from aifnav.eval.trial import render_goal
 from aifnav.paths import MODELS
 from aifnav.sim.patterns import PATTERNS
@@ -158,7 +158,8 @@ class Robot:
         if goal.name not in goals:
             goals[goal.name] = render_goal((goal.x, goal.y, goal.yaw))
         self.goal = goals[goal.name]
-        self.ids: list[tuple[float, int, str]] = []  # (time, step, plan id) of each observation
+        # (time, step, plan id, contact onset) of each observation
+        self.ids: list[tuple[float, int, str, bool]] = []
         self.client = Client(session, robot)
         self.backend = SimBackend(start=self.start, render=render)
         self.bridge = Bridge(session, self.backend, BridgeConfig(robot=robot, lockstep=False))
@@ -167,7 +168,7 @@ class Robot:
 
     def _on_obs(self, obs: protocol.Observation) -> None:
         if obs.episode == 1:
-            self.ids.append((time.monotonic(), obs.step, obs.plan_id))
+            self.ids.append((time.monotonic(), obs.step, obs.plan_id, obs.collision))
 
     def begin(self) -> None:
         self.bridge.start()
@@ -179,7 +180,7 @@ class Robot:
         self.client.set_goal(self.goal, name=self.robot, confirm=30)
 
     def first_plan(self) -> bool:
-        return any(pid for _, _, pid in list(self.ids))
+        return any(pid for _, _, pid, _ in list(self.ids))
 
     def close(self) -> None:
         self.selector.close()
@@ -191,17 +192,25 @@ def percentile(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q)) if xs else float("nan")
 
 
-def idle_share(ids: list[str]) -> dict:
-    """One robot's steps in the window (its plan id per step, '' = no plan step ran): how many,
-    the share idle, and the idle steps by cause (``idle_causes``: waiting for a late plan,
-    stopped by the safety rules; an idle run at the window's start is neither, its cause before
-    the window). No step at all: the robot did nothing, idle share 1."""
+def idle_share(ids: list[str], bumps: list[bool] | None = None) -> dict:
+    """One robot's steps in the window (its plan id per step, '' = no plan step ran; ``bumps``:
+    the contact onset each step ended with): how many, the share idle, and the idle steps by
+    cause (``idle_causes``: waiting for a late plan, stopped by the safety rules; after a plan
+    that ended at its contact onset (``planning.stop_on_bump``): the re-plan from where the
+    bump left the robot, which needs the frame after it; an idle run at the window's start is
+    none of them, its cause before the window). ``idle_between_plans``: the late and the
+    stopped share, what a plan in time avoids. No step at all: the robot did nothing, idle
+    share 1."""
     runs = runs_of(ids)
+    bumped = bump_ends(ids, bumps) if bumps is not None else set()
     idle = sum(k for pid, k in runs if not pid)
     waiting, stopped = idle_causes(runs)
+    after_bump = sum(k for i, (pid, k) in enumerate(runs) if not pid and i - 1 in bumped)
+    stopped -= after_bump  # idle_causes counts every plan cut short
     return {"steps": len(ids), "idle_steps": idle,
             "idle_share": idle / len(ids) if ids else 1.0,
-            "idle_waiting": waiting, "idle_stopped": stopped}
+            "idle_between_plans": (waiting + stopped) / len(ids) if ids else 1.0,
+            "idle_waiting": waiting, "idle_stopped": stopped, "idle_after_bump": after_bump}
 
 
 def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> dict:
@@ -235,8 +244,8 @@ def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> di
                 stack.check()
             t1, wall1 = time.monotonic(), time.time()
             reports = [(r.robot, list(r.selector.history)) for r in fleet_]
-            ids = [(r.robot, [pid for t, _, pid in list(r.ids) if t0 <= t < t1])
-                   for r in fleet_]
+            steps = [(r.robot, [(pid, bump) for t, _, pid, bump in list(r.ids) if t0 <= t < t1])
+                     for r in fleet_]
         finally:
             for r in fleet_:
                 r.close()
@@ -245,13 +254,19 @@ def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> di
     made = [rep for _, hist in reports for rep in hist if rep.plan is not None]
     decisions = [rep for rep in made if wall0 <= rep.plan.stamp < wall1]
     latency = [rep.timings_ms["total"] / 1e3 for rep in decisions]
-    arrivals = {robot: plan_arrivals(runs_of(seq)) for robot, seq in ids}
+    ids = {robot: [pid for pid, _ in seq] for robot, seq in steps}
+    bumps = {robot: [b for _, b in seq] for robot, seq in steps}
+    arrivals = {robot: plan_arrivals(runs_of(ids[robot]), bump_ends(ids[robot], bumps[robot]))
+                for robot in ids}
     in_time = sum(a["in_time"] for a in arrivals.values())
     late = sum(a["late"] for a in arrivals.values())
     stopped = sum(a["after_stop"] for a in arrivals.values())
-    starved = [robot for robot, a in arrivals.items() if a["in_time"] + a["late"] == 0]
-    idle = {robot: idle_share(seq) for robot, seq in ids}
+    after_bump = sum(a["after_bump"] for a in arrivals.values())
+    starved = [robot for robot, a in arrivals.items()
+               if a["in_time"] + a["late"] + a["after_bump"] == 0]
+    idle = {robot: idle_share(ids[robot], bumps[robot]) for robot in ids}
     shares = [v["idle_share"] for v in idle.values()]
+    between = [v["idle_between_plans"] for v in idle.values()]
     return {"robots": n, "method": cfg.label(), "render": args.render,
             # the methods the run's decisions (the window's and those before it) say ran (the
             # selector's), and any the world model or the policy said they ran instead
@@ -263,9 +278,11 @@ def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> di
             "latency_p50_s": percentile(latency, 50), "latency_p99_s": percentile(latency, 99),
             "latency_max_s": max(latency, default=float("nan")),
             "plans_in_time": in_time, "plans_late": late, "plans_after_stop": stopped,
+            "plans_after_bump": after_bump,
             "in_time_frac": in_time / max(1, in_time + late), "starved": starved,
             "all_in_time": late == 0 and stopped == 0 and not starved,
             "idle": idle, "idle_share_max": max(shares, default=1.0),
+            "idle_between_plans_max": max(between, default=1.0),
             "idle_share_mean": float(np.mean(shares)) if shares else 1.0,
             "efe_infer_ms_p50": percentile([rep.timings_ms["efe_infer"] for rep in decisions],
                                            50),
@@ -274,15 +291,17 @@ def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> di
 
 def table(rows: list[dict], args, cfg: method.MethodConfig) -> str:
     head = ("| robots | decisions/s | decision p50 / p99 (s) | plans in time | late | after a "
-            "safety stop | every robot in time | idle share, worst robot | idle share, mean | "
-            "EFE pass p50 (ms) | load avg |")
-    lines = [head, "|" + "---|" * 11]
+            "safety stop | after a bump | every robot in time | idle between plans, worst robot "
+            "| idle share, worst robot / mean | EFE pass p50 (ms) | load avg |")
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         lines.append(f"| {r['robots']} | {r['decisions_per_s']:.2f} | {r['latency_p50_s']:.2f} / "
                      f"{r['latency_p99_s']:.2f} | {100 * r['in_time_frac']:.1f} % "
                      f"({r['plans_in_time']}) | {r['plans_late']} | {r['plans_after_stop']} | "
+                     f"{r.get('plans_after_bump', 0)} | "
                      f"{'yes' if r['all_in_time'] else 'no'} | "
-                     f"{100 * r['idle_share_max']:.1f} % | {100 * r['idle_share_mean']:.1f} % | "
+                     f"{100 * r.get('idle_between_plans_max', r['idle_share_max']):.1f} % | "
+                     f"{100 * r['idle_share_max']:.1f} % / {100 * r['idle_share_mean']:.1f} % | "
                      f"{r['efe_infer_ms_p50']:.0f} | {r['loadavg_1min']:.1f} |")
     ok = [r["robots"] for r in rows if r["all_in_time"]]
     lease = f"{args.lease_ms} ms" if args.lease_ms else f"the preset's {presets.ZENOH_LEASE_MS} ms"
@@ -291,7 +310,8 @@ def table(rows: list[dict], args, cfg: method.MethodConfig) -> str:
                   f"device {args.device}, frames {'rendered' if args.render else 'not rendered'}"
                   f", lease {lease}, {args.seconds:.0f} s a run, plan T_a = {presets.T_A} steps "
                   f"× {presets.DT} s). Idle share: a robot's steps in the window with no plan "
-                  f"step running."]
+                  f"step running; between plans: waiting for a late plan or stopped by the "
+                  f"safety rules, not the re-plan after a plan that ended at its bump."]
     return "\n".join(lines)
 
 

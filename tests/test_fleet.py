@@ -235,12 +235,33 @@ def test_policy_serves_a_fleet_in_one_batched_pass_equal_to_each_robot_alone(zen
 def test_idle_share_counts_every_step_with_no_plan_step_running():
     from benchmarks.fleet import idle_share
 
-    # 2 idle at the window's start (cause before it), 3 waiting for a late plan, 2 after a stop
-    ids = [""] * 2 + ["a"] * 32 + [""] * 3 + ["b"] * 5 + ["stop-1"] + [""] * 2 + ["c"] * 5
-    assert idle_share(ids) == {"steps": 50, "idle_steps": 7, "idle_share": 7 / 50,
-                               "idle_waiting": 3, "idle_stopped": 2}
+    # 2 idle at the window's start (cause before it), 3 waiting for a late plan, 2 after a stop,
+    # 1 after plan d ended at its contact onset (its last step bumped)
+    ids = ([""] * 2 + ["a"] * 32 + [""] * 3 + ["b"] * 5 + ["stop-1"] + [""] * 2 + ["c"] * 5
+           + ["d"] * 4 + [""] + ["e"] * 3)
+    bumps = [False] * len(ids)
+    bumps[2 + 32 + 3 + 5 + 1 + 2 + 5 + 3] = True  # d's last step
+    bumps[5] = True  # a contact in the middle of plan a ends nothing
+    assert idle_share(ids, bumps) == {
+        "steps": 58, "idle_steps": 8, "idle_share": 8 / 58, "idle_between_plans": 5 / 58,
+        "idle_waiting": 3, "idle_stopped": 2, "idle_after_bump": 1}
+    assert idle_share(ids)["idle_stopped"] == 3  # without the contacts: every cut plan alike
     assert idle_share(["a"] * 10)["idle_share"] == 0.0
     assert idle_share([])["idle_share"] == 1.0  # no step in the window: it did nothing
+
+
+def test_plan_arrivals_tell_a_re_plan_after_a_bump_from_a_late_plan_and_a_stop():
+    from aifnav.eval.plan_runs import bump_ends, plan_arrivals, runs_of
+
+    ids = ["a"] * 32 + [""] + ["b"] * 4 + [""] * 2 + ["c"] * 3 + [""] + ["d"] * 2 + ["e"] * 2
+    bumps = [False] * len(ids)
+    bumps[32 + 1 + 3] = True  # b ended at a bump
+    ends = bump_ends(ids, bumps)
+    assert ends == {2}
+    assert plan_arrivals(runs_of(ids), ends) == {"in_time": 1, "late": 1, "after_bump": 1,
+                                                 "after_stop": 1}
+    with pytest.raises(ValueError, match="one per step"):
+        bump_ends(ids, bumps[:-1])
 
 
 def test_random_models_write_the_outcome_model_only_where_the_method_reads_one(tmp_path):

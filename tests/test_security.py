@@ -360,7 +360,9 @@ def test_router_cli_honours_its_config_and_refuses_missing_certificates(tmp_path
     finally:
         proc.terminate()
         try:
-            proc.wait(20)  # a loaded machine can take a while to close the TLS listener
+            # a graceful exit is not what this test checks: a loaded machine took 20 s to
+            # close the TLS listener once, the whole suite's biggest wait
+            proc.wait(3)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(5)

@@ -39,18 +39,34 @@ def idle_causes(runs: list[tuple[str, int]]) -> tuple[int, int]:
     return waiting, stopped
 
 
-def plan_arrivals(runs: list[tuple[str, int]]) -> dict[str, int]:
+def bump_ends(ids: list[str], bumps: list[bool]) -> set[int]:
+    """The runs (indices into ``runs_of(ids)``) of plans whose last step ended with a contact
+    onset: where a plan that stops on a bump (``planning.stop_on_bump``) ended."""
+    if len(ids) != len(bumps):
+        raise ValueError(f"bumps must be one per step ({len(ids)}), got {len(bumps)}")
+    out, end = set(), 0
+    for k, (pid, n) in enumerate(runs_of(ids)):
+        end += n
+        if pid and bumps[end - 1]:
+            out.add(k)
+    return out
+
+
+def plan_arrivals(runs: list[tuple[str, int]], bumped: set[int] = frozenset()
+                  ) -> dict[str, int]:
     """How each plan after the first arrived, from the runs of one robot's plan ids:
     ``in_time`` (it followed the running plan with no idle step), ``late`` (the robot stood idle
     after a whole plan: it ran out of plan; an idle run at the end counts, its plan not come),
-    ``after_stop`` (it followed a plan the safety rules cut short)."""
-    out = {"in_time": 0, "late": 0, "after_stop": 0}
+    ``after_bump`` (it followed a plan that ended at its contact onset: the run indices in
+    ``bumped``, ``bump_ends``), ``after_stop`` (it followed a plan the safety rules cut short)."""
+    out = {"in_time": 0, "late": 0, "after_bump": 0, "after_stop": 0}
     start = next((i for i, (pid, _) in enumerate(runs) if pid), len(runs))
-    runs = runs[start:]
-    for i in range(1, len(runs)):
+    for i in range(start + 1, len(runs)):
         pid = runs[i][0]
         if pid and runs[i - 1][0]:
             out["in_time"] += 1
         elif not pid:
-            out["late" if complete(runs[i - 1]) else "after_stop"] += 1
+            cause = ("late" if complete(runs[i - 1]) else
+                     "after_bump" if i - 1 in bumped else "after_stop")
+            out[cause] += 1
     return out

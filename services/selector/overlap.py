@@ -6,13 +6,13 @@ when the next decision starts (the selector then decides on observation ``end - 
 
     L = ceil(q(T_F + L) · (1 + margin) / dt) + margin_steps        (the least such L)
 
-with q(w) the ``quantile`` of the last ``window`` decision wall times (decision due → plan sent:
-the world model's wait for the observation, propose, EFE and select), each scaled to ``w``
-imagined steps per candidate from the ``T_F + P`` it imagined: a decision made L steps ahead
-imagines the L-step rest of the running plan (the EFE ``prefix``) before its T_F steps, so it costs
-more than one made from rest, and a lead measured on the one must not be used for the other
-(scaling propose too over-estimates, on the safe side). The bridge plays the new plan from where
-the running one ends (``Plan.after``).
+with q(w) the ``quantile`` (default 1: the slowest) of the last ``window`` decision wall times
+(decision due → plan sent: the world model's wait for the observation, propose, EFE and
+select), each scaled to ``w`` imagined steps per candidate from the ``T_F + P`` it imagined: a
+decision made L steps ahead imagines the L-step rest of the running plan (the EFE ``prefix``)
+before its T_F steps, so it costs more than one made from rest, and a lead measured on the one
+must not be used for the other (scaling propose too over-estimates, on the safe side). The
+bridge plays the new plan from where the running one ends (``Plan.after``).
 
 In lockstep the bridge's clock stands still while no plan runs (``Observation.lockstep``), so a
 decision costs the robot no time and L = 0: the next decision starts when the plan has ended, on
@@ -36,7 +36,10 @@ from pydantic import BaseModel, Field
 class OverlapConfig(BaseModel):
     """The adaptive rule's numbers (the selector's ``lead``)."""
 
-    quantile: float = Field(default=0.9, gt=0.0, le=1.0)
+    # the slowest of the recent decisions: a late plan leaves the robot idle, a lead a few
+    # steps longer only decides on a frame a little older. At q 0.9, 8 robots on one host
+    # (benchmarks/fleet.py) left 1 plan in 65 late: p99 1.36 s against p50 0.33 s
+    quantile: float = Field(default=1.0, gt=0.0, le=1.0)
     window: int = Field(default=10, ge=1)  # recent decisions the quantile is taken over
     margin: float = Field(default=0.25, ge=0.0)  # relative, for decisions slower than seen
     margin_steps: int = Field(default=1, ge=0)  # the observation's and the plan's way
