@@ -196,6 +196,7 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
     chain = chain or plain_chain(model, feature)
     decoded_f = with_extrinsic and not from_head
     closed = epistemic == "lower-kl"  # the rollout filters its own imagined frames
+    needs = () if closed else ("prior_h",)  # of predict()'s extras, what this rollout reads
     bumps = model.bump_head is not None and with_bump
     per_row = torch.zeros(3 if bumps else 2, batch, steps, dtype=dtype, device=device)
     if keep is not None and len(keep) != len(jobs):
@@ -211,7 +212,8 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
         r = active[t]
         if r < b.batch:
             b = b.index(slice(0, r))
-        pred, prior_l, extra = model.predict(b, acts[:r, t], noise_h=u_h[t, :r])  # (1)–(4)
+        pred, prior_l, extra = model.predict(b, acts[:r, t], noise_h=u_h[t, :r],   # (1)–(4)
+                                             extras=needs)
         imagined = pred._replace(s_l=sample_st(prior_l, u_prior[t, :r]))
         if closed:
             embed, f_hat = chain(imagined, decoded_f)                            # (5)

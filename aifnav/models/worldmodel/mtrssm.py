@@ -56,6 +56,9 @@ from aifnav.models.worldmodel.decoder import Decoder
 from aifnav.models.worldmodel.encoder import Encoder
 from aifnav.models.worldmodel.overshoot import extra_terms
 
+# what predict() returns beside the lower prior by default: everything training reads
+EXTRAS = ("prior_h", "post_h", "dl_mean")
+
 
 def mlp(i: int, h: int, o: int) -> nn.Sequential:
     """Linear → LayerNorm → SiLU → Linear: the prior/posterior head of every latent."""
@@ -114,15 +117,21 @@ class MTRSSM(nn.Module):
     # ------------------------------------------------------------------ one step (Fig. 4)
     def predict(self, belief: Belief, action_prev: torch.Tensor,
                 noise_h: torch.Tensor | None = None,
-                generator: torch.Generator | None = None) -> tuple[Belief, torch.Tensor, dict]:
+                generator: torch.Generator | None = None,
+                extras: tuple[str, ...] = EXTRAS) -> tuple[Belief, torch.Tensor, dict]:
         """Steps (1)–(4) of Fig. 4 for a (B, 2) previous action. Returns the belief with d^h_t,
         s^h_t ~ q^h, d^l_t new (s_l still s^l_{t-1}), the lower prior (B, Gl, Kl) and extras
-        (higher prior/posterior probabilities, μ^h(z^h_{t-1}) (B, Dl)).
+        (higher prior/posterior probabilities, μ^h(z^h_{t-1}) (B, Dl)). ``extras``: the ones to
+        compute besides ``post_h`` (which (2) samples from); an imagined rollout needs no
+        μ^h (a training term) and the paper's epistemic term no p^h: two MLPs a step fewer.
         """
         c = self.cfg
-        dl_mean = self.dl_head(torch.cat([belief.d_h, belief.s_h], -1))
+        out: dict = {}
+        if "dl_mean" in extras:
+            out["dl_mean"] = self.dl_head(torch.cat([belief.d_h, belief.s_h], -1))
         u_h, d_h = self.f_h(torch.cat([belief.d_h, belief.s_h], -1), belief.u_h)        # (1)
-        prior_h = probs_from_logits(self.prior_h(d_h), c.s_h[1], c.unimix)
+        if "prior_h" in extras:
+            out["prior_h"] = probs_from_logits(self.prior_h(d_h), c.s_h[1], c.unimix)
         post_h = probs_from_logits(
             self.post_h(torch.cat([d_h, belief.d_l, belief.s_l], -1)), c.s_h[1], c.unimix)
         s_h = sample_st(post_h, noise_h, generator)                                       # (2)
@@ -131,7 +140,7 @@ class MTRSSM(nn.Module):
                             belief.u_l)                                                   # (3)
         prior_l = probs_from_logits(self.prior_l(d_l), c.s_l[1], c.unimix)                # (4)
         pred = Belief(d_h, s_h, d_l, belief.s_l, u_h, u_l)
-        return pred, prior_l, {"prior_h": prior_h, "post_h": post_h, "dl_mean": dl_mean}
+        return pred, prior_l, {**out, "post_h": post_h}
 
     def posterior(self, belief: Belief, embed: torch.Tensor) -> torch.Tensor:
         """q^l(s^l_t | d^l_t, e(o_t)) for (B, E) embeddings → (B, Gl, Kl)."""

@@ -38,7 +38,7 @@ class WorldModel(Protocol):
 
     def predict(self, belief: Belief, action_prev: torch.Tensor,
                 noise_h: torch.Tensor | None = None,
-                generator: torch.Generator | None = None
+                generator: torch.Generator | None = None, extras: tuple[str, ...] = ()
                 ) -> tuple[Belief, torch.Tensor, dict]: ...
 
     def posterior(self, belief: Belief, embed: torch.Tensor) -> torch.Tensor: ...

@@ -72,10 +72,12 @@ class RSSM(nn.Module):
 
     def predict(self, belief: Belief, action_prev: torch.Tensor,
                 noise_h: torch.Tensor | None = None,
-                generator: torch.Generator | None = None) -> tuple[Belief, torch.Tensor, dict]:
+                generator: torch.Generator | None = None,
+                extras: tuple[str, ...] = ()) -> tuple[Belief, torch.Tensor, dict]:
         """h_t from (h_{t-1}, s_{t-1}, a_{t-1}) and the prior p(s_t | h_t) (B, G, K).
 
-        ``noise_h`` is accepted and unused (one level: there is no higher sample to draw).
+        ``noise_h`` and ``extras`` are accepted and unused (one level: there is no higher
+        sample to draw, nothing else to return).
         """
         x = self.inp(torch.cat([belief.s_l, action_input(action_prev, self.cfg.action_norm)], -1))
         hs = torch.split(belief.d_l, self.widths, dim=-1)
