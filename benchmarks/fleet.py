@@ -53,7 +53,7 @@ import numpy as np
 from tqdm import tqdm
 
 from aifnav import method, presets, protocol, transport
-from aifnav.eval.plan_runs import bump_ends, idle_causes, plan_arrivals, runs_of
+from aifnav.eval.plan_runs import bump_ends, complete, plan_arrivals, runs_of
 from aifnav.eval.trial import render_goal
 from aifnav.paths import MODELS
 from aifnav.sim.patterns import PATTERNS
@@ -192,25 +192,37 @@ def percentile(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q)) if xs else float("nan")
 
 
-def idle_share(ids: list[str], bumps: list[bool] | None = None) -> dict:
+def idle_share(ids: list[str], bumps: list[bool] | None = None, since: int = 0) -> dict:
     """One robot's steps in the window (its plan id per step, '' = no plan step ran; ``bumps``:
     the contact onset each step ended with): how many, the share idle, and the idle steps by
     cause (``idle_causes``: waiting for a late plan, stopped by the safety rules; after a plan
     that ended at its contact onset (``planning.stop_on_bump``): the re-plan from where the
     bump left the robot, which needs the frame after it; an idle run at the window's start is
     none of them, its cause before the window). ``idle_between_plans``: the late and the
-    stopped share, what a plan in time avoids. No step at all: the robot did nothing, idle
-    share 1."""
+    stopped share, what a plan in time avoids. ``since``: the window's first step; the steps
+    before it only tell the causes (a plan the window cuts at its start is whole). No step in
+    the window: the robot did nothing, idle share 1."""
     runs = runs_of(ids)
     bumped = bump_ends(ids, bumps) if bumps is not None else set()
-    idle = sum(k for pid, k in runs if not pid)
-    waiting, stopped = idle_causes(runs)
-    after_bump = sum(k for i, (pid, k) in enumerate(runs) if not pid and i - 1 in bumped)
-    stopped -= after_bump  # idle_causes counts every plan cut short
-    return {"steps": len(ids), "idle_steps": idle,
-            "idle_share": idle / len(ids) if ids else 1.0,
-            "idle_between_plans": (waiting + stopped) / len(ids) if ids else 1.0,
-            "idle_waiting": waiting, "idle_stopped": stopped, "idle_after_bump": after_bump}
+    counts = {"": 0, "waiting": 0, "stopped": 0, "bump": 0}
+    at = 0
+    for i, (pid, k) in enumerate(runs):
+        inside = max(0, at + k - max(at, since))  # this run's steps in the window
+        at += k
+        if pid or not inside:
+            continue
+        counts[""] += inside
+        if i and (i - 1) in bumped:
+            counts["bump"] += inside
+        elif i:  # as idle_causes tells them: after a whole plan it was late, else stopped
+            counts["waiting" if complete(runs[i - 1]) else "stopped"] += inside
+    steps = len(ids) - since
+    return {"steps": steps, "idle_steps": counts[""],
+            "idle_share": counts[""] / steps if steps > 0 else 1.0,
+            "idle_between_plans": ((counts["waiting"] + counts["stopped"]) / steps
+                                   if steps > 0 else 1.0),
+            "idle_waiting": counts["waiting"], "idle_stopped": counts["stopped"],
+            "idle_after_bump": counts["bump"]}
 
 
 def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> dict:
@@ -244,8 +256,10 @@ def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> di
                 stack.check()
             t1, wall1 = time.monotonic(), time.time()
             reports = [(r.robot, list(r.selector.history)) for r in fleet_]
-            steps = [(r.robot, [(pid, bump) for t, _, pid, bump in list(r.ids) if t0 <= t < t1])
-                     for r in fleet_]
+            # every step up to the window's end, and where the window begins: what came before
+            # it tells what the window's first idle steps followed
+            steps = [(r.robot, [(pid, bump) for t, _, pid, bump in list(r.ids) if t < t1],
+                      sum(1 for t, *_ in list(r.ids) if t < t0)) for r in fleet_]
         finally:
             for r in fleet_:
                 r.close()
@@ -254,17 +268,18 @@ def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> di
     made = [rep for _, hist in reports for rep in hist if rep.plan is not None]
     decisions = [rep for rep in made if wall0 <= rep.plan.stamp < wall1]
     latency = [rep.timings_ms["total"] / 1e3 for rep in decisions]
-    ids = {robot: [pid for pid, _ in seq] for robot, seq in steps}
-    bumps = {robot: [b for _, b in seq] for robot, seq in steps}
-    arrivals = {robot: plan_arrivals(runs_of(ids[robot]), bump_ends(ids[robot], bumps[robot]))
-                for robot in ids}
+    ids = {robot: [pid for pid, _ in seq] for robot, seq, _ in steps}
+    bumps = {robot: [b for _, b in seq] for robot, seq, _ in steps}
+    since = {robot: k for robot, _, k in steps}
+    arrivals = {robot: plan_arrivals(runs_of(ids[robot]), bump_ends(ids[robot], bumps[robot]),
+                                     since[robot]) for robot in ids}
     in_time = sum(a["in_time"] for a in arrivals.values())
     late = sum(a["late"] for a in arrivals.values())
     stopped = sum(a["after_stop"] for a in arrivals.values())
     after_bump = sum(a["after_bump"] for a in arrivals.values())
     starved = [robot for robot, a in arrivals.items()
                if a["in_time"] + a["late"] + a["after_bump"] == 0]
-    idle = {robot: idle_share(ids[robot], bumps[robot]) for robot in ids}
+    idle = {robot: idle_share(ids[robot], bumps[robot], since[robot]) for robot in ids}
     shares = [v["idle_share"] for v in idle.values()]
     between = [v["idle_between_plans"] for v in idle.values()]
     return {"robots": n, "method": cfg.label(), "render": args.render,

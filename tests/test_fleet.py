@@ -246,6 +246,9 @@ def test_idle_share_counts_every_step_with_no_plan_step_running():
         "steps": 58, "idle_steps": 8, "idle_share": 8 / 58, "idle_between_plans": 5 / 58,
         "idle_waiting": 3, "idle_stopped": 2, "idle_after_bump": 1}
     assert idle_share(ids)["idle_stopped"] == 3  # without the contacts: every cut plan alike
+    # a window that begins inside plan a: a is still whole, the idle after it still late
+    late = idle_share(ids, bumps, since=20)
+    assert late["steps"] == 38 and late["idle_waiting"] == 3 and late["idle_steps"] == 6
     assert idle_share(["a"] * 10)["idle_share"] == 0.0
     assert idle_share([])["idle_share"] == 1.0  # no step in the window: it did nothing
 
@@ -260,6 +263,12 @@ def test_plan_arrivals_tell_a_re_plan_after_a_bump_from_a_late_plan_and_a_stop()
     assert ends == {2}
     assert plan_arrivals(runs_of(ids), ends) == {"in_time": 1, "late": 1, "after_bump": 1,
                                                  "after_stop": 1}
+    # counted from step 20 on, inside plan a: a is whole, the idle after it late, as before
+    assert plan_arrivals(runs_of(ids), ends, since=20) == {"in_time": 1, "late": 1,
+                                                            "after_bump": 1, "after_stop": 1}
+    # from step 33 on, b's start: only what follows b counts
+    assert plan_arrivals(runs_of(ids), ends, since=33) == {"in_time": 1, "late": 0,
+                                                            "after_bump": 1, "after_stop": 1}
     with pytest.raises(ValueError, match="one per step"):
         bump_ends(ids, bumps[:-1])
 

@@ -52,16 +52,24 @@ def bump_ends(ids: list[str], bumps: list[bool]) -> set[int]:
     return out
 
 
-def plan_arrivals(runs: list[tuple[str, int]], bumped: set[int] = frozenset()
-                  ) -> dict[str, int]:
+def plan_arrivals(runs: list[tuple[str, int]], bumped: set[int] = frozenset(),
+                  since: int = 0) -> dict[str, int]:
     """How each plan after the first arrived, from the runs of one robot's plan ids:
     ``in_time`` (it followed the running plan with no idle step), ``late`` (the robot stood idle
     after a whole plan: it ran out of plan; an idle run at the end counts, its plan not come),
     ``after_bump`` (it followed a plan that ended at its contact onset: the run indices in
-    ``bumped``, ``bump_ends``), ``after_stop`` (it followed a plan the safety rules cut short)."""
+    ``bumped``, ``bump_ends``), ``after_stop`` (it followed a plan the safety rules cut short).
+    ``since``: count only the runs that begin at this step or later (a measuring window), the
+    runs before it still telling what came before them: a plan the window cuts at its start is
+    whole, not cut short."""
     out = {"in_time": 0, "late": 0, "after_bump": 0, "after_stop": 0}
     start = next((i for i, (pid, _) in enumerate(runs) if pid), len(runs))
+    begins = [0]
+    for _, n in runs:
+        begins.append(begins[-1] + n)
     for i in range(start + 1, len(runs)):
+        if begins[i] < since:
+            continue
         pid = runs[i][0]
         if pid and runs[i - 1][0]:
             out["in_time"] += 1
