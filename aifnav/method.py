@@ -268,10 +268,11 @@ METHODS: dict[str, dict] = {
 }
 
 # what the demo, eval nav and the systemd units run when none is named: the outcome model with
-# the epistemic value on latents. On the honest twin's main setting (36 trials each,
-# results/nav/honest) it reached 83.3 %, the paper's lower-level KL ("outcome") 88.9 % and only
-# extrinsic 75.0 %; its decision costs a fraction of "outcome"'s 1 s (results/decision), which a
-# fleet, a loaded host and recovery after a fault need (issues 23, 24)
+# the epistemic value on latents. On the honest twin (36 trials a set, results/nav/honest) it
+# reached 83.3 / 80.6 % in main / main-b, the paper's lower-level KL ("outcome") 88.9 / 77.8 and
+# only extrinsic 75.0 / 91.7: a tie over both sets. Its decision costs a quarter of "outcome"'s
+# (results/decision), which a fleet, a loaded host and recovery after a fault need (issues 23,
+# 24); it keeps the epistemic term that issue 21 is to make pay
 DEFAULT_METHOD = "outcome-higher-kl"
 DEFAULT_PRESET = "cpu"
 
