@@ -335,6 +335,14 @@ def resolve(method: str | Path = DEFAULT_METHOD, preset: str | None = None,
         raise ValueError(_errors(exc, f"method {name}")) from None
 
 
+def rollout_epistemic(cfg: MethodConfig) -> str | None:
+    """The epistemic value the world model's rollout computes for ``cfg`` (``Engine``'s
+    ``epistemic``): the method's, or None where G has no epistemic term and the outcome model
+    answers the others, so that no rollout runs at all."""
+    skip = cfg.efe.mode == "only-extrinsic" and cfg.world_model.outcome is not None
+    return None if skip else cfg.efe.epistemic
+
+
 def checkpoint_dir(models: str | Path, folder: str) -> Path:
     """A checkpoint folder of a method: absolute as it is, relative under ``models``."""
     p = Path(folder)

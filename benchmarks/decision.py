@@ -78,10 +78,9 @@ def default_variant() -> Variant:
     """The default method (``method.DEFAULT_METHOD``) as the world-model service runs it
     (``services/worldmodel/service.py:load_engine``)."""
     cfg = method.resolve()
-    outcome = cfg.world_model.outcome is not None
-    skip = cfg.efe.mode == "only-extrinsic" and outcome
-    return Variant(True, True, True, stride=1, outcome=outcome, bf16=cfg.world_model.bf16,
-                   epistemic=None if skip else cfg.efe.epistemic, mode=cfg.efe.mode)
+    return Variant(True, True, True, stride=1, outcome=cfg.world_model.outcome is not None,
+                   bf16=cfg.world_model.bf16, epistemic=method.rollout_epistemic(cfg),
+                   mode=cfg.efe.mode)
 
 
 VARIANTS = {

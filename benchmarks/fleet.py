@@ -26,7 +26,7 @@ Measured once every robot has had its first plan, for ``--seconds`` of wall cloc
   (``aifnav.eval.plan_runs.plan_arrivals``; an idle step at the end of the window counts as late);
 - each robot's idle share: the fraction of its steps in the window with no plan step running,
   split into waiting for a late plan and stopped by the safety rules
-  (``aifnav.eval.plan_runs.idle_causes``; idle at the window's start is neither); the table
+  (``aifnav.eval.plan_runs.idle_by_cause``; idle at the window's start is neither); the table
   gives the worst robot's and the mean;
 - "in time": every robot got a next plan and none came late.
 
@@ -53,7 +53,7 @@ import numpy as np
 from tqdm import tqdm
 
 from aifnav import method, presets, protocol, transport
-from aifnav.eval.plan_runs import bump_ends, complete, plan_arrivals, runs_of
+from aifnav.eval.plan_runs import bump_ends, idle_by_cause, plan_arrivals, runs_of
 from aifnav.eval.trial import render_goal
 from aifnav.paths import MODELS
 from aifnav.sim.patterns import PATTERNS
@@ -195,34 +195,24 @@ def percentile(xs: list[float], q: float) -> float:
 def idle_share(ids: list[str], bumps: list[bool] | None = None, since: int = 0) -> dict:
     """One robot's steps in the window (its plan id per step, '' = no plan step ran; ``bumps``:
     the contact onset each step ended with): how many, the share idle, and the idle steps by
-    cause (``idle_causes``: waiting for a late plan, stopped by the safety rules; after a plan
+    cause (``idle_by_cause``: waiting for a late plan, stopped by the safety rules; after a plan
     that ended at its contact onset (``planning.stop_on_bump``): the re-plan from where the
-    bump left the robot, which needs the frame after it; an idle run at the window's start is
-    none of them, its cause before the window). ``idle_between_plans``: the late and the
+    bump left the robot, which needs the frame after it; idle before the first plan is none of
+    them). ``idle_between_plans``: the late and the
     stopped share, what a plan in time avoids. ``since``: the window's first step; the steps
     before it only tell the causes (a plan the window cuts at its start is whole). No step in
     the window: the robot did nothing, idle share 1."""
     runs = runs_of(ids)
     bumped = bump_ends(ids, bumps) if bumps is not None else set()
-    counts = {"": 0, "waiting": 0, "stopped": 0, "bump": 0}
-    at = 0
-    for i, (pid, k) in enumerate(runs):
-        inside = max(0, at + k - max(at, since))  # this run's steps in the window
-        at += k
-        if pid or not inside:
-            continue
-        counts[""] += inside
-        if i and (i - 1) in bumped:
-            counts["bump"] += inside
-        elif i:  # as idle_causes tells them: after a whole plan it was late, else stopped
-            counts["waiting" if complete(runs[i - 1]) else "stopped"] += inside
+    c = idle_by_cause(runs, bumped, since)
+    idle = sum(1 for pid in ids[since:] if not pid)
     steps = len(ids) - since
-    return {"steps": steps, "idle_steps": counts[""],
-            "idle_share": counts[""] / steps if steps > 0 else 1.0,
-            "idle_between_plans": ((counts["waiting"] + counts["stopped"]) / steps
+    return {"steps": steps, "idle_steps": idle,
+            "idle_share": idle / steps if steps > 0 else 1.0,
+            "idle_between_plans": ((c["waiting"] + c["stopped"]) / steps
                                    if steps > 0 else 1.0),
-            "idle_waiting": counts["waiting"], "idle_stopped": counts["stopped"],
-            "idle_after_bump": counts["bump"]}
+            "idle_waiting": c["waiting"], "idle_stopped": c["stopped"],
+            "idle_after_bump": c["after_bump"]}
 
 
 def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> dict:

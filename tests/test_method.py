@@ -259,3 +259,11 @@ def test_every_method_finds_its_committed_checkpoints_from_any_directory(name, t
         folders.append(cfg.policy.checkpoint or cfg.policy.kind)
     for folder in folders:
         assert (method.checkpoint_dir(models, folder) / "config.json").is_file(), folder
+
+
+def test_the_rollout_computes_the_methods_epistemic_value_or_none():
+    assert method.rollout_epistemic(resolve()) == "higher-kl"  # the default
+    assert method.rollout_epistemic(resolve("outcome")) == "lower-kl"
+    assert method.rollout_epistemic(resolve("outcome-extrinsic")) is None  # nothing to roll
+    # without an outcome model the rollout answers the extrinsic term: it still runs
+    assert method.rollout_epistemic(resolve("only-extrinsic")) == "lower-kl"

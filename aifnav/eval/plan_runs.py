@@ -24,19 +24,40 @@ def complete(run: tuple[str, int]) -> bool:
     return bool(pid) and not pid.startswith("stop-") and n >= presets.T_A
 
 
+def _begins(runs: list[tuple[str, int]]) -> list[int]:
+    """The step each run begins at (and, last, the step after the last run)."""
+    out = [0]
+    for _, n in runs:
+        out.append(out[-1] + n)
+    return out
+
+
+def idle_by_cause(runs: list[tuple[str, int]], bumped: set[int] = frozenset(),
+                  since: int = 0) -> dict[str, int]:
+    """Idle steps by what came before them: ``waiting`` (after a plan that ran all its T_a
+    steps: the next plan was late), ``after_bump`` (after a plan that ended at its contact
+    onset: the run indices in ``bumped``, ``bump_ends``; the re-plan needs the frame after the
+    bump), ``stopped`` (after a plan cut short, the dead-man's lease lapsed or a producer's
+    liveliness token went, or after a stop plan: the safety rules stopped the robot); an idle
+    run before the first plan is none of them. ``since``: only the steps from this one on count
+    (a measuring window), the runs before it still telling what came before."""
+    out = {"waiting": 0, "after_bump": 0, "stopped": 0}
+    begins = _begins(runs)
+    for i, (pid, _) in enumerate(runs):
+        inside = begins[i + 1] - max(begins[i], since)  # this run's steps from ``since`` on
+        if pid or not i or inside <= 0:
+            continue
+        cause = ("waiting" if complete(runs[i - 1]) else
+                 "after_bump" if i - 1 in bumped else "stopped")
+        out[cause] += inside
+    return out
+
+
 def idle_causes(runs: list[tuple[str, int]]) -> tuple[int, int]:
-    """Idle steps (waiting for a plan, stopped by the safety rules). Idle after a plan that ran
-    all its T_a steps: the next plan was late. Idle after a plan cut short (the dead-man's lease
-    lapsed or a producer's liveliness token went, so the bridge dropped it) or after a stop plan:
-    the safety rules stopped the robot, and it waits for the decision that follows."""
-    waiting = stopped = 0
-    for i, (pid, n) in enumerate(runs):
-        if not pid and i:
-            if complete(runs[i - 1]):
-                waiting += n
-            else:
-                stopped += n
-    return waiting, stopped
+    """Idle steps (waiting for a plan, stopped): :func:`idle_by_cause` with every plan cut short
+    counted as stopped."""
+    c = idle_by_cause(runs)
+    return c["waiting"], c["stopped"]
 
 
 def bump_ends(ids: list[str], bumps: list[bool]) -> set[int]:
@@ -64,9 +85,7 @@ def plan_arrivals(runs: list[tuple[str, int]], bumped: set[int] = frozenset(),
     whole, not cut short."""
     out = {"in_time": 0, "late": 0, "after_bump": 0, "after_stop": 0}
     start = next((i for i, (pid, _) in enumerate(runs) if pid), len(runs))
-    begins = [0]
-    for _, n in runs:
-        begins.append(begins[-1] + n)
+    begins = _begins(runs)
     for i in range(start + 1, len(runs)):
         if begins[i] < since:
             continue

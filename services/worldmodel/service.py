@@ -288,12 +288,10 @@ def load_engine(cfg: method.MethodConfig, models: str | Path, device: str = "aut
                          f"'aifnav serve bound', not the world model")
     ckpt = method.checkpoint_dir(models, wm.checkpoint or wm.kind)
     outcome = None if wm.outcome is None else method.checkpoint_dir(models, wm.outcome)
-    # G without an epistemic term, and the outcome model answering the others: no rollout
-    skip = cfg.efe.mode == "only-extrinsic" and outcome is not None
     engine = Engine.load(ckpt, method.checkpoint_dir(models, wm.feature), device, threads,
                          outcome=outcome, bf16=wm.bf16,
                          bump_preference=cfg.efe.bump_preference,
-                         epistemic=None if skip else cfg.efe.epistemic)
+                         epistemic=method.rollout_epistemic(cfg))
     if engine.kind != wm.kind:
         raise SystemExit(f"world_model.kind {wm.kind} but {ckpt} holds a {engine.kind}")
     return engine
