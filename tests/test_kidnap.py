@@ -251,6 +251,9 @@ def test_sim_kidnap_moves_the_robot_mid_run_into_a_new_episode(sim_net):
     first = client.bridge_kidnap(there)
 
     assert not bridge.player.active
+    # the reply can overtake the publications: they travel on their own
+    _until(lambda: episodes, 2.0, "an episode message after the put-down")
+    _until(lambda: any(o.kidnapped for o in obs), 2.0, "the lift's observation")
     (ep,) = episodes
     assert first.episode == ep.episode == bridge.episode and ep.episode > 2**31
     assert first.step == 0 and not first.kidnapped
