@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from aifnav import presets
 
@@ -64,6 +65,21 @@ class SamplingSection(_Section):
                             description="candidate sequences a proposal holds")
     M: int = Field(5, ge=1, le=64, description="higher-level samples per imagined step")
     N: int = Field(5, ge=1, le=64, description="lower-level samples per higher-level one")
+    # beyond the paper (issue 22): an escape the policy seldom proposes once the collision
+    # monitor has stopped the robot close to an obstacle (models/policy/repertoire.py)
+    turns: tuple[float, ...] = Field(
+        (), max_length=16, description="heading changes (degrees, + left) of turn-then-drive "
+                                       "candidates added to the policy's, each turning in "
+                                       "place to it and then driving straight")
+
+    @field_validator("turns")
+    @classmethod
+    def _turns_in_range(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        for deg in v:
+            if not (math.isfinite(deg) and 0.0 < abs(deg) <= 180.0):
+                raise ValueError(f"turns: {deg} must be a finite heading change in "
+                                 f"[-180, 180] degrees, not 0")
+        return v
 
 
 class PlanningSection(_Section):
@@ -149,6 +165,10 @@ SERVICE_SECTIONS: dict[str, tuple[str, ...]] = {
 }
 
 
+# (section, field) added after results recorded their methods' digests (MethodConfig.digest)
+_LATER_FIELDS = (("sampling", "turns"),)
+
+
 class MethodConfig(BaseModel):
     """A method: its name, the preset it was sized by, and its sections (paper defaults)."""
 
@@ -164,8 +184,16 @@ class MethodConfig(BaseModel):
     world_model: WorldModelSection = WorldModelSection()
 
     def digest(self) -> str:
-        """8 hex digits of the canonical JSON: two processes running the same method agree."""
-        text = json.dumps(self.model_dump(mode="json"), sort_keys=True)
+        """8 hex digits of the canonical JSON: two processes running the same method agree. A
+        field added since methods were recorded (``_LATER_FIELDS``) enters only when it is not
+        at its default, so the digests in results written before it still name the same
+        method."""
+        data = self.model_dump(mode="json")
+        for section, field in _LATER_FIELDS:
+            if data[section][field] == type(self).model_fields[section].default.model_dump(
+                    mode="json")[field]:
+                del data[section][field]
+        text = json.dumps(data, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:8]
 
     def label(self) -> str:
@@ -249,6 +277,12 @@ METHODS: dict[str, dict] = {
     # the TurtleBot 4's LiDAR as a second sense (issue 22): the clearance term beside the
     # camera's; the paper's camera-only method stays "paper"
     "outcome-range": _with(_OUTCOME, {"range": {"enabled": True}}),
+    # ... on the default method, with turn-then-drive escapes beside the proposals: the way
+    # out once the collision monitor has stopped the robot short of an obstacle
+    "outcome-range-turns": _with(_OUTCOME, {"efe": {"epistemic": "higher-kl"},
+                                            "range": {"enabled": True},
+                                            "sampling": {"turns": (-135.0, -90.0, 90.0, 135.0,
+                                                                   180.0)}}),
     # the paper's ablations (Table III) of the stack with the outcome model
     "outcome-rssm": _with(_OUTCOME, {"world_model": {"kind": "rssm"}}),
     "outcome-gsp": _with(_OUTCOME, {"policy": {"kind": "gsp"}}),

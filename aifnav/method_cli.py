@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 
 from aifnav import paths
 from aifnav.method import (
@@ -21,9 +22,17 @@ from aifnav.method import (
 
 
 def _parse_value(text: str):
-    """A flag's text as the model reads it: none / null → None, else the text (pydantic's lax
-    mode turns "8" into 8, "true" into True)."""
-    return None if text.lower() in ("none", "null") else text
+    """A flag's text as the model reads it: none / null → None, a list as JSON
+    (``--sampling.turns "[90, -90]"``), else the text (pydantic's lax mode turns "8" into 8,
+    "true" into True)."""
+    if text.lower() in ("none", "null"):
+        return None
+    if text.lstrip().startswith("["):
+        try:
+            return json.loads(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a JSON list: {exc}") from None
+    return text
 
 
 def add_method_args(parser: argparse.ArgumentParser, service: str) -> None:

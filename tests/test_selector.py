@@ -111,14 +111,14 @@ def _up(a, b, sel: Selector) -> None:
     _wait(lambda: all(sel.alive[s] for s in seen & set(sel.alive.kinds)))
 
 
-def _started(a, b, stand, cfg: SelectorConfig | None = None) -> Selector:
+def _started(a, b, stand, cfg: SelectorConfig | None = None, scan=None) -> Selector:
     """Policy and world model up, a selector, a goal and the first observation."""
     stand.start_policy()
     stand.start_worldmodel()
     sel = Selector(a, cfg or SelectorConfig()).start()
     _up(a, b, sel)
     b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
-    _obs(b, 0)
+    _obs(b, 0, scan=scan)
     return sel
 
 
@@ -127,12 +127,13 @@ def _report(b):
                              protocol.PlanReport, 3.0)
 
 
-def _obs(b, step, episode=0, plan_id="", lockstep=True):
+def _obs(b, step, episode=0, plan_id="", lockstep=True, scan=None):
     """An observation as the bridge sends it: ``plan_id`` is the plan it is playing; by default
     the sim bridge in lockstep, as evaluation runs it (a decision costs the robot no time)."""
     b.put(protocol.key_obs(), protocol.Observation(
         episode=episode, step=step, stamp=0.0, image=_img(step), odom=protocol.Pose2D(
-            x=0, y=0, yaw=0), action=(0.1, 0.0), plan_id=plan_id, lockstep=lockstep).encode())
+            x=0, y=0, yaw=0), action=(0.1, 0.0), plan_id=plan_id, lockstep=lockstep,
+        scan=scan).encode())
 
 
 @pytest.mark.parametrize("mode, expect", [("full", None), ("only-extrinsic", C - 1),
@@ -500,15 +501,8 @@ def _scan_wall_ahead(x: float) -> protocol.Scan:
 def test_the_range_term_enters_g_from_the_latest_scan_when_the_method_says(net, name):
     a, b, stand, plans = net
     cfg = resolve(name)
-    stand.start_policy()
-    stand.start_worldmodel()
-    sel = Selector(a, SelectorConfig(method=cfg)).start()
+    sel = _started(a, b, stand, SelectorConfig(method=cfg), scan=_scan_wall_ahead(0.6))
     try:
-        _up(a, b, sel)
-        b.put(protocol.key_goal(), protocol.Goal(image=_img(5)).encode())
-        b.put(protocol.key_obs(), protocol.Observation(
-            episode=0, step=0, stamp=0.0, image=_img(0), odom=protocol.Pose2D(x=0, y=0, yaw=0),
-            lockstep=True, scan=_scan_wall_ahead(0.6)).encode())
         rep = _wait(lambda: (r := _report(b)).status == "ok" and r)
         v = np.linspace(0.0, 0.3, C)
         G = efe.combine(np.repeat((2 - 5 * v)[:, None], T_F, 1),
@@ -520,6 +514,28 @@ def test_the_range_term_enters_g_from_the_latest_scan_when_the_method_says(net, 
             assert rep.chosen == int(np.argmin(G + rep.range.mean(1)))
         else:
             assert rep.range is None and np.allclose(rep.G, G, atol=1e-5)
+    finally:
+        sel.close()
+
+
+def test_turn_candidates_join_the_proposals_and_win_where_g_says(net):
+    """A wall 0.35 m ahead: every proposal drives at it (the range term makes them pay), the one
+    escape turns about and drives away; the world model scores all of them, the report holds
+    them all, and the plan is the escape's."""
+    a, b, stand, plans = net
+    cfg = resolve("outcome-range", overrides={"efe": {"mode": "only-extrinsic"},
+                                              "sampling": {"turns": [180.0]}})
+    sel = _started(a, b, stand, SelectorConfig(method=cfg), scan=_scan_wall_ahead(0.35))
+    try:
+        rep = _wait(lambda: (r := _report(b)).status == "ok" and r)
+        (req,) = stand.efe_requests
+        assert req.candidates.shape == (C + 1, T_F, 2)
+        assert rep.candidates.shape == (C + 1, 2 + T_F, 2) and rep.G.shape == (C + 1,)
+        assert np.allclose(rep.candidates[C, :2], [[0.0, 0.0], [0.1, 0.0]])  # the past
+        assert rep.chosen == C and (rep.range[C] < 1e-2).all()
+        plan = _wait(lambda: plans and plans[-1])
+        assert np.allclose(plan.actions, req.candidates[C, :cfg.planning.execute])
+        assert plan.actions[0, 0] == 0.0 and plan.actions[0, 1] > 0.0  # it turns first
     finally:
         sel.close()
 

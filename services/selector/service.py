@@ -52,6 +52,7 @@ from aifnav.episodes import EpisodeGate
 from aifnav.method import MethodConfig, resolve
 from aifnav.method_cli import add_method_args, method_from_args
 from aifnav.models import clearance, decision
+from aifnav.models.policy import repertoire
 from services.selector import resume
 from services.selector.overlap import Overlap, OverlapConfig
 
@@ -654,7 +655,13 @@ class Selector:
                                             n=n, num_candidates=self.sampling.candidates,
                                             seed=seed),
                     protocol.ProposeReply, self.planning.propose_timeout)
-            return replies["policy"].candidates
+            proposed = replies["policy"].candidates
+            if not self.sampling.turns:
+                return proposed
+            # the fixed escapes beside the proposals, led by the same past actions
+            escapes = repertoire.turn_then_drive(past, self.sampling.turns,
+                                                 proposed.shape[1] - decision.PAST_STEPS)
+            return np.concatenate([proposed, escapes.astype(proposed.dtype)])
 
         def score(futures: np.ndarray) -> decision.Terms:
             """2. EFE terms of each candidate from the current belief, rolled forward over the
@@ -699,7 +706,7 @@ class Selector:
         t3 = time.perf_counter()
         self._set_report(
             status="ok", reason="", step=cur.step, precision=d.precision, plan=plan,
-            candidates=proposal.candidates, epistemic=terms.epistemic, extrinsic=terms.extrinsic,
+            candidates=d.candidates, epistemic=terms.epistemic, extrinsic=terms.extrinsic,
             bump=terms.bump if self.efe.bump_term else None, range=d.terms.range,
             G=np.asarray(G, np.float32), chosen=chosen, policy_kind=proposal.policy_kind,
             world_model=terms.world_model, monitor=cur.monitor,
