@@ -326,12 +326,15 @@ def test_the_lead_covers_a_high_quantile_of_the_recent_decision_times():
                    cap=32)
     assert rule.lead(lockstep=False, horizon=64) == 1  # nothing measured yet: the margin alone
     rule.record(0.5, work=64)  # from rest: T_F = 64 steps imagined, no prefix
-    # L = 5 steps ahead imagines 64 + 5 steps: 0.5 * 69 / 64 * 1.25 = 0.67 s -> 4 steps, + 1
-    assert rule.expected_s(69) == pytest.approx(0.5 * 69 / 64)
-    assert rule.lead(lockstep=False, horizon=64) == 5
-    assert 5 * 0.2 >= 1.25 * rule.expected_s(64 + 5)  # covers the decision it starts
-    for _ in range(3):
+    # one time of a window of 4: the margin 4 x 0.25. L = 7 steps ahead imagines 64 + 7 steps:
+    # 0.5 * 71 / 64 * 2 = 1.11 s -> 6 steps, + 1
+    assert rule.margin() == pytest.approx(1.0)
+    assert rule.expected_s(71) == pytest.approx(0.5 * 71 / 64)
+    assert rule.lead(lockstep=False, horizon=64) == 7
+    assert 7 * 0.2 >= 2.0 * rule.expected_s(64 + 7)  # covers the decision it starts
+    for k in range(3):
         rule.record(0.6, work=64 + 8)  # decisions made ahead imagine the prefix too
+        assert rule.margin() == pytest.approx(0.25 * 4 / (k + 2))  # narrower as they come
     q = float(np.quantile([0.5 * 64 / 64, 0.6 * 64 / 72, 0.6 * 64 / 72, 0.6 * 64 / 72], 0.9))
     assert rule.expected_s(64) == pytest.approx(q)
     lead = rule.lead(lockstep=False, horizon=64)
@@ -371,7 +374,9 @@ def test_the_next_decision_starts_early_enough_and_imagines_the_rest_of_the_plan
         if lockstep:
             assert lead == 0
         else:  # with its prefix the next decision imagines T_F + lead steps
-            assert lead == math.ceil(took * (T_F + lead) / T_F * 1.25 / 0.2) + 1
+            margin = 1 + sel.overlap.margin()  # one decision seen: the widest margin
+            assert margin == pytest.approx(1 + 0.25 * sel.overlap.cfg.window)
+            assert lead == math.ceil(took * (T_F + lead) / T_F * margin / 0.2) + 1
             assert lead * 0.2 >= took * (T_F + lead) / T_F
         for k in (1, 2, 3):  # the plan reaches the robot 3 steps after its decision began
             _obs(b, k, lockstep=lockstep)

@@ -126,6 +126,11 @@ def test_the_budget_is_the_methods_decision():
     assert cost(biggest) == 3072 and cpu.refusal(biggest) is None
     assert cem.refusal(_request(50, 64, 2)) is None
     assert cpu.refusal(_request(50, 64, 2)) is not None
+    # the selector's turn-then-drive escapes are scored beside the proposals: within the budget
+    turns = budget_of(method.resolve("outcome-range-turns", "cpu"))
+    assert turns.width == 13 * 4 and turns.label.startswith("8 candidates + 5 turns")
+    assert turns.refusal(_request(13, 64, 2, prefix=np.zeros((32, 2), np.float32),
+                                  min_belief_step=0)) is None
 
 
 def test_the_inbox_keeps_the_newest_of_each_kind_and_robot_within_its_cap():

@@ -4,7 +4,7 @@ A decision made while a plan runs must reach the bridge before that plan's last 
 robot stands still between plans. The lead L is how many steps of the running plan are still left
 when the next decision starts (the selector then decides on observation ``end - L``):
 
-    L = ceil(q(T_F + L) · (1 + margin) / dt) + margin_steps        (the least such L)
+    L = ceil(q(T_F + L) · (1 + margin · window / k) / dt) + margin_steps    (the least such L)
 
 with q(w) the ``quantile`` (default 1: the slowest) of the last ``window`` decision wall times
 (decision due → plan sent: the world model's wait for the observation, propose, EFE and
@@ -13,6 +13,12 @@ decision made L steps ahead imagines the L-step rest of the running plan (the EF
 before its T_F steps, so it costs more than one made from rest, and a lead measured on the one
 must not be used for the other (scaling propose too over-estimates, on the safe side). The
 bridge plays the new plan from where the running one ends (``Plan.after``).
+
+The margin is wider while few times are known (k of the ``window``): robots that share services
+and start together decide together, and a decision's time then depends on where in the batch it
+falls, so the first one a robot sees may be the batch's fastest. Eight robots started at once
+(``benchmarks/fleet.py``) got their only late plan so: the second decision of one robot took
+1.1 s (propose 0.9 s, its place in the batch) on a lead set from its first, 0.45 s.
 
 In lockstep the bridge's clock stands still while no plan runs (``Observation.lockstep``), so a
 decision costs the robot no time and L = 0: the next decision starts when the plan has ended, on
@@ -42,6 +48,7 @@ class OverlapConfig(BaseModel):
     quantile: float = Field(default=1.0, gt=0.0, le=1.0)
     window: int = Field(default=10, ge=1)  # recent decisions the quantile is taken over
     margin: float = Field(default=0.25, ge=0.0)  # relative, for decisions slower than seen
+    # (× window / k while only k < window are seen)
     margin_steps: int = Field(default=1, ge=0)  # the observation's and the plan's way
 
 
@@ -66,6 +73,10 @@ class Overlap:
         scaled = [s * work / w for s, w in self.times]
         return float(np.quantile(np.asarray(scaled), self.cfg.quantile))
 
+    def margin(self) -> float:
+        """The relative margin: ``margin`` once the window is full, wider before (module doc)."""
+        return self.cfg.margin * self.cfg.window / max(1, len(self.times))
+
     def lead(self, lockstep: bool, horizon: int = 1) -> int:
         """Steps of the running plan left when the next decision is due; ``horizon``: the
         candidates' T_F, to which the decision adds the lead as its prefix."""
@@ -75,7 +86,7 @@ class Overlap:
             return 0
         lead = 0
         while True:  # the least fixed point: each step adds prefix work, so it only grows
-            q = self.expected_s(horizon + lead) * (1.0 + self.cfg.margin)
+            q = self.expected_s(horizon + lead) * (1.0 + self.margin())
             need = min(self.cap, math.ceil(q / self.dt - 1e-9) + self.cfg.margin_steps)
             if need <= lead:
                 return lead

@@ -75,12 +75,15 @@ class Budget:
 
 
 def budget_of(cfg: method.MethodConfig, models: str | Path | None = None) -> Budget:
-    """The budget of ``cfg``'s decision: its candidates × T_F × M × N (the sampling section, which
-    the world model takes flags of), or, with a CEM policy, one of CEM's iterations (its samples,
-    each scored by the world model) where that asks more; the policy kind is the method's own,
-    as the method file every service reads names it. ``models``: where a CEM folder resolves."""
+    """The budget of ``cfg``'s decision: its candidates (and turns) × T_F × M × N (the sampling
+    section, which the world model takes flags of), or, with a CEM policy, one of CEM's
+    iterations (its samples, each scored by the world model) where that asks more; the policy
+    kind is the method's own, as the method file every service reads names it. ``models``:
+    where a CEM folder resolves."""
     s = cfg.sampling
-    n, steps, who = s.candidates, presets.T_F, f"{s.candidates} candidates"
+    n, steps, who = s.candidates + len(s.turns), presets.T_F, f"{s.candidates} candidates"
+    if s.turns:  # the selector's turn-then-drive escapes are scored beside the proposals
+        who += f" + {len(s.turns)} turns"
     if cfg.policy.kind == "cem":
         cem = _cem_config(cfg, models)
         if cem.samples * cem.future_steps > n * steps:
