@@ -49,8 +49,8 @@ def test_a_rerun_skips_finished_trials_and_tables_use_all_rows(tmp_path):
 def test_every_table_shows_the_bounds_beside_the_methods(tmp_path):
     from aifnav.eval.nav import BOUNDS, tables_markdown
 
-    def write(method, successes):
-        d = tmp_path / f"{method}-main"
+    def write(method, successes, setting="main"):
+        d = tmp_path / f"{method}-{setting}"
         d.mkdir()
         rows = [{"spec": {"case_id": str(i), "trial": 0, "exploration": i % 2 == 0},
                  "success": ok, "collisions": 1, "steps": 500} for i, ok in enumerate(successes)]
@@ -60,13 +60,17 @@ def test_every_table_shows_the_bounds_beside_the_methods(tmp_path):
     write("paper", [True, False])
     resolve("paper").write(tmp_path / "paper-main" / "method.json")
     write("random", [False, False])
+    write("mine", [True, True])  # a method run from a file: a row after the named ones
+    resolve("paper").write(tmp_path / "mine-main" / "method.json")
+    write("paper", [False], setting="main-b")  # another setting's run is not
+    resolve("paper").write(tmp_path / "paper-main-b" / "method.json")
     lines = tables_markdown(tmp_path, "main").splitlines()
     body = [ln for ln in lines if ln.startswith("| ") and "method" not in ln]
     assert [ln.split(" | ")[0] for ln in body] == [
-        "| paper", f"| {BOUNDS['random']}", f"| {BOUNDS['oracle']}"]
-    assert "| 100.0 |" in body[2] and "| 50.0 |" in body[0]
+        "| paper", "| mine", f"| {BOUNDS['random']}", f"| {BOUNDS['oracle']}"]
+    assert "| 100.0 |" in body[3] and "| 50.0 |" in body[0] and "| 100.0 |" in body[1]
     # each row names the resolved method it ran; folders from before method.json say so
-    assert body[0].endswith(f"| {resolve('paper').label()} |") and body[1].endswith("| – |")
+    assert body[0].endswith(f"| {resolve('paper').label()} |") and body[2].endswith("| – |")
 
 
 def test_decision_arrays_keep_the_bump_term_when_every_decision_had_one():
