@@ -274,6 +274,21 @@ METHODS: dict[str, dict] = {
     # the outcome model from data a robot collects by itself (issue 20): roaming only (round
     # 0: models/outcome-roam), then rounds of its own use (aifnav collect own)
     "outcome-roam": _with(_OUTCOME, {"world_model": {"outcome": "outcome-roam"}}),
+    # ... after two rounds of its own use (96 tasks each, the default's epistemic value;
+    # models/outcome-own2, results/nav/own): 72.2 / 91.7 % in main / main-b, but 12-23
+    # contacts a trial, since its data hold bumps only of the plans it chose
+    "outcome-own": _with(_OUTCOME, {"efe": {"epistemic": "higher-kl"},
+                                    "world_model": {"outcome": "outcome-own2"}}),
+    # ... trained on both rounds with careless roaming beside them (aifnav collect
+    # --bump-prob: bumps of commands it would not have chosen), from the roaming model
+    "outcome-own-mix": _with(_OUTCOME, {"efe": {"epistemic": "higher-kl"},
+                                        "world_model": {"outcome": "outcome-own-mix"}}),
+    # ... under the stricter preference for not bumping (1e-4 in place of 1e-2): its bump
+    # predictions span a third of the counterfactual model's range (a base rate of 2 % of
+    # steps in its data), so the default preference weighs them a third as much
+    "outcome-own-mix-strict": _with(_OUTCOME, {"efe": {"epistemic": "higher-kl",
+                                                       "bump_preference": 1e-4},
+                                               "world_model": {"outcome": "outcome-own-mix"}}),
     # the TurtleBot 4's LiDAR as a second sense (issue 22): the clearance term beside the
     # camera's; the paper's camera-only method stays "paper"
     "outcome-range": _with(_OUTCOME, {"range": {"enabled": True}}),
