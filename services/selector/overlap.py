@@ -18,7 +18,10 @@ The margin is wider while few times are known (k of the ``window``): robots that
 and start together decide together, and a decision's time then depends on where in the batch it
 falls, so the first one a robot sees may be the batch's fastest. Eight robots started at once
 (``benchmarks/fleet.py``) got their only late plan so: the second decision of one robot took
-1.1 s (propose 0.9 s, its place in the batch) on a lead set from its first, 0.45 s.
+1.1 s (propose 0.9 s, its place in the batch) on a lead set from its first, 0.45 s. It did not
+make N = 8 safe: three runs had 0, 0 and 2 late plans in 64–68 (results/fleet-s12). Recording each
+decision as if it had also waited out one pass of each service (its replies' ``infer_ms``) was
+tried beside it and gave 0, 1 and 1: not kept.
 
 In lockstep the bridge's clock stands still while no plan runs (``Observation.lockstep``), so a
 decision costs the robot no time and L = 0: the next decision starts when the plan has ended, on
