@@ -190,8 +190,8 @@ class MethodConfig(BaseModel):
         method."""
         data = self.model_dump(mode="json")
         for section, field in _LATER_FIELDS:
-            if data[section][field] == type(self).model_fields[section].default.model_dump(
-                    mode="json")[field]:
+            part = getattr(self, section)
+            if getattr(part, field) == type(part).model_fields[field].default:
                 del data[section][field]
         text = json.dumps(data, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:8]
@@ -225,6 +225,7 @@ METHOD_PRESETS: dict[str, dict] = {
 # same obstacle only bumps again)
 _OUTCOME = {"world_model": {"outcome": "outcome"}, "planning": {"stop_on_bump": True}}
 _EXTRINSIC = {"efe": {"mode": "only-extrinsic"}}
+_HIGHER_KL = {"efe": {"epistemic": "higher-kl"}}  # the default's epistemic value (imagine.py)
 _CEM = {"policy": {"kind": "cem"},
         # CEM scores hundreds of sequences a proposal: the selector waits that long for it
         "planning": {"propose_timeout": 900.0}}
@@ -268,7 +269,7 @@ METHODS: dict[str, dict] = {
     "outcome-extrinsic-nobump": _with(_OUTCOME, _EXTRINSIC, {"efe": {"bump_term": False}}),
     # the epistemic value on latents alone (issues 21, 24): the slow level's KL along an
     # open-loop rollout, no frame decoded (imagine.py)
-    "outcome-higher-kl": _with(_OUTCOME, {"efe": {"epistemic": "higher-kl"}}),
+    "outcome-higher-kl": _with(_OUTCOME, _HIGHER_KL),
     # replanning every 16 steps in place of the paper's T_a = 32
     "outcome-replan16": _with(_OUTCOME, {"planning": {"execute": 16}}),
     # the outcome model from data a robot collects by itself (issue 20): roaming only (round
@@ -277,27 +278,25 @@ METHODS: dict[str, dict] = {
     # ... after two rounds of its own use (96 tasks each, the default's epistemic value;
     # models/outcome-own2, results/nav/own): 72.2 / 91.7 % in main / main-b, but 12-23
     # contacts a trial, since its data hold bumps only of the plans it chose
-    "outcome-own": _with(_OUTCOME, {"efe": {"epistemic": "higher-kl"},
-                                    "world_model": {"outcome": "outcome-own2"}}),
+    "outcome-own": _with(_OUTCOME, _HIGHER_KL, {"world_model": {"outcome": "outcome-own2"}}),
     # ... trained on both rounds with careless roaming beside them (aifnav collect
     # --bump-prob: bumps of commands it would not have chosen), from the roaming model
-    "outcome-own-mix": _with(_OUTCOME, {"efe": {"epistemic": "higher-kl"},
-                                        "world_model": {"outcome": "outcome-own-mix"}}),
+    "outcome-own-mix": _with(_OUTCOME, _HIGHER_KL,
+                               {"world_model": {"outcome": "outcome-own-mix"}}),
     # ... under the stricter preference for not bumping (1e-4 in place of 1e-2): its bump
     # predictions span a third of the counterfactual model's range (a base rate of 2 % of
     # steps in its data), so the default preference weighs them a third as much
-    "outcome-own-mix-strict": _with(_OUTCOME, {"efe": {"epistemic": "higher-kl",
-                                                       "bump_preference": 1e-4},
-                                               "world_model": {"outcome": "outcome-own-mix"}}),
+    "outcome-own-mix-strict": _with(_OUTCOME, _HIGHER_KL, {"efe": {"bump_preference": 1e-4},
+                                                            "world_model": {
+                                                                "outcome": "outcome-own-mix"}}),
     # the TurtleBot 4's LiDAR as a second sense (issue 22): the clearance term beside the
     # camera's; the paper's camera-only method stays "paper"
     "outcome-range": _with(_OUTCOME, {"range": {"enabled": True}}),
     # ... on the default method, with turn-then-drive escapes beside the proposals: the way
     # out once the collision monitor has stopped the robot short of an obstacle
-    "outcome-range-turns": _with(_OUTCOME, {"efe": {"epistemic": "higher-kl"},
-                                            "range": {"enabled": True},
-                                            "sampling": {"turns": (-135.0, -90.0, 90.0, 135.0,
-                                                                   180.0)}}),
+    "outcome-range-turns": _with(_OUTCOME, _HIGHER_KL, {
+        "range": {"enabled": True},
+        "sampling": {"turns": (-135.0, -90.0, 90.0, 135.0, 180.0)}}),
     # the paper's ablations (Table III) of the stack with the outcome model
     "outcome-rssm": _with(_OUTCOME, {"world_model": {"kind": "rssm"}}),
     "outcome-gsp": _with(_OUTCOME, {"policy": {"kind": "gsp"}}),

@@ -238,18 +238,20 @@ def tables_markdown(out: Path, setting: str, kidnap: str = "") -> str:
     """Every method run under ``out`` for ``setting`` in one table: methods first, then the
     bounds (random, render, oracle), each over the trials it has; ``kidnap`` ("-kidnapSTEP"):
     the runs of kidnapped trials."""
-    named = [m for m in METHODS if m not in BOUNDS]
-    runs = [(m, out / f"{m}-{setting}{kidnap}{sfx}") for m, sfx in
-            itertools.product([*named, *BOUNDS], ("", MONITOR))]
-    # methods run from a file (--method FILE.json5) are rows too, after the named ones
-    known = {folder for _, folder in runs}
     ends = [f"-{setting}{kidnap}{sfx}" for sfx in ("", MONITOR)]
-    files = sorted((f.name[:-len(end)], f) for f in (out.iterdir() if out.is_dir() else ())
+
+    def folders(methods):
+        return [(m, out / f"{m}{end}") for m in methods for end in ends]
+
+    named = folders(m for m in METHODS if m not in BOUNDS)
+    bounds = folders(BOUNDS)
+    # methods run from a file (--method FILE.json5) are rows too, after the named ones
+    known = {folder for _, folder in named + bounds}
+    files = sorted((f.name.removesuffix(end), f) for f in (out.iterdir() if out.is_dir() else ())
                    for end in ends if f.name.endswith(end) and f not in known
-                   and f.name[:-len(end)] and (f / "method.json").is_file())
-    split = len(named) * 2
+                   and f.name != end and (f / "method.json").is_file())
     rows = []
-    for method, folder in [*runs[:split], *files, *runs[split:]]:
+    for method, folder in named + files + bounds:
         done = load_done(folder / "trials.jsonl")
         if done:
             monitored = all(r.get("monitor", False) for r in done.values())
