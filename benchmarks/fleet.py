@@ -53,7 +53,7 @@ import numpy as np
 from tqdm import tqdm
 
 from aifnav import method, presets, protocol, transport
-from aifnav.eval.plan_runs import bump_ends, idle_by_cause, plan_arrivals, runs_of
+from aifnav.eval.plan_runs import bump_ends, idle_by_cause, late_runs, plan_arrivals, runs_of
 from aifnav.eval.trial import render_goal
 from aifnav.paths import MODELS
 from aifnav.sim.patterns import PATTERNS
@@ -263,6 +263,18 @@ def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> di
     since = {robot: k for robot, _, k in steps}
     arrivals = {robot: plan_arrivals(runs_of(ids[robot]), bump_ends(ids[robot], bumps[robot]),
                                      since[robot]) for robot in ids}
+    # where each late plan came, and the decision that made the plan the robot waited for: its
+    # time, how far ahead of the running plan's end it began, and when it was sent
+    sent = {rep.plan.plan_id: rep for rep in made}
+    late_at = []
+    for robot in ids:
+        for lr in late_runs(runs_of(ids[robot]), bump_ends(ids[robot], bumps[robot]),
+                            since[robot]):
+            rep = sent.get(lr["next"])
+            late_at.append({"robot": robot, **lr, "window_steps": len(ids[robot]),
+                            "decision_ms": None if rep is None else {
+                                k: round(rep.timings_ms[k]) for k in
+                                ("total", "propose", "efe", "ahead")}})
     in_time = sum(a["in_time"] for a in arrivals.values())
     late = sum(a["late"] for a in arrivals.values())
     stopped = sum(a["after_stop"] for a in arrivals.values())
@@ -283,7 +295,7 @@ def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> di
             "latency_p50_s": percentile(latency, 50), "latency_p99_s": percentile(latency, 99),
             "latency_max_s": max(latency, default=float("nan")),
             "plans_in_time": in_time, "plans_late": late, "plans_after_stop": stopped,
-            "plans_after_bump": after_bump,
+            "plans_after_bump": after_bump, "late_at": late_at,
             "in_time_frac": in_time / max(1, in_time + late), "starved": starved,
             "all_in_time": late == 0 and stopped == 0 and not starved,
             "idle": idle, "idle_share_max": max(shares, default=1.0),

@@ -273,6 +273,19 @@ def test_plan_arrivals_tell_a_re_plan_after_a_bump_from_a_late_plan_and_a_stop()
         bump_ends(ids, bumps[:-1])
 
 
+def test_late_runs_say_where_each_late_plan_came_and_which_plan_ended_the_wait():
+    from aifnav.eval.plan_runs import bump_ends, late_runs, plan_arrivals, runs_of
+
+    ids = ["a"] * 32 + [""] + ["b"] * 32 + [""] * 2 + ["c"] * 32 + [""]
+    runs, ends = runs_of(ids), bump_ends(ids, [False] * len(ids))
+    late = late_runs(runs, ends)
+    assert late == [{"step": 32, "idle_steps": 1, "after": "a", "next": "b"},
+                    {"step": 65, "idle_steps": 2, "after": "b", "next": "c"},
+                    {"step": 99, "idle_steps": 1, "after": "c", "next": ""}]  # not come yet
+    assert len(late) == plan_arrivals(runs, ends)["late"]
+    assert [r["step"] for r in late_runs(runs, ends, since=40)] == [65, 99]
+
+
 def test_random_models_write_the_outcome_model_only_where_the_method_reads_one(tmp_path):
     from aifnav.models import checkpoint
     from benchmarks.fleet import random_models

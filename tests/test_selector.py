@@ -375,8 +375,9 @@ def test_the_next_decision_starts_early_enough_and_imagines_the_rest_of_the_plan
             assert lead == 0
         else:  # with its prefix the next decision imagines T_F + lead steps
             margin = 1 + sel.overlap.margin()  # one decision seen: the widest margin
-            assert margin == pytest.approx(1 + 0.25 * sel.overlap.cfg.window)
-            assert lead == math.ceil(took * (T_F + lead) / T_F * margin / 0.2) + 1
+            assert margin == pytest.approx(1 + sel.overlap.cfg.margin * sel.overlap.cfg.window)
+            assert lead == (math.ceil(took * (T_F + lead) / T_F * margin / 0.2)
+                            + sel.overlap.cfg.margin_steps)
             assert lead * 0.2 >= took * (T_F + lead) / T_F
         for k in (1, 2, 3):  # the plan reaches the robot 3 steps after its decision began
             _obs(b, k, lockstep=lockstep)

@@ -19,9 +19,11 @@ and start together decide together, and a decision's time then depends on where 
 falls, so the first one a robot sees may be the batch's fastest. Eight robots started at once
 (``benchmarks/fleet.py``) got their only late plan so: the second decision of one robot took
 1.1 s (propose 0.9 s, its place in the batch) on a lead set from its first, 0.45 s. It did not
-make N = 8 safe: three runs had 0, 0 and 2 late plans in 64–68 (results/fleet-s12). Recording each
-decision as if it had also waited out one pass of each service (its replies' ``infer_ms``) was
-tried beside it and gave 0, 1 and 1: not kept.
+make N = 8 safe: three runs had 0, 0 and 2 late plans in 64–68 (results/fleet-s12), each late one
+a decision twice the slowest of its last ten (1.0–1.2 s against 0.5–0.6 s: where its proposal fell
+in a batch of eight). Recording each decision as if it had also waited out one pass of each
+service (its replies' ``infer_ms``) was tried beside it and gave 0, 1 and 1: not kept. A margin of
+0.5 (was 0.25) and 2 margin steps (was 1) gave 0 late in 263 over four runs (results/fleet-s13).
 
 In lockstep the bridge's clock stands still while no plan runs (``Observation.lockstep``), so a
 decision costs the robot no time and L = 0: the next decision starts when the plan has ended, on
@@ -50,9 +52,12 @@ class OverlapConfig(BaseModel):
     # (benchmarks/fleet.py) left 1 plan in 65 late: p99 1.36 s against p50 0.33 s
     quantile: float = Field(default=1.0, gt=0.0, le=1.0)
     window: int = Field(default=10, ge=1)  # recent decisions the quantile is taken over
-    margin: float = Field(default=0.25, ge=0.0)  # relative, for decisions slower than seen
-    # (× window / k while only k < window are seen)
-    margin_steps: int = Field(default=1, ge=0)  # the observation's and the plan's way
+    # relative, for decisions slower than seen (× window / k while only k < window are seen):
+    # in a shared batch a decision took 2× the slowest of its last ten (1.2 against 0.6 s);
+    # 0.25 left 2 plans late in 265 at N = 8 (results/fleet-s12)
+    margin: float = Field(default=0.5, ge=0.0)
+    # the observation's way to the selector and the plan's to the bridge, one step each
+    margin_steps: int = Field(default=2, ge=0)
 
 
 class Overlap:
