@@ -99,18 +99,23 @@ def test_outcome_terms_read_f_and_bump_from_the_rollout_and_roll_a_prefix_first(
     assert not torch.allclose(ext0, ext)
 
 
-def test_train_outcome_cli_round_trip_and_the_engine_reads_it(tmp_path):
-    from worldmodel_util import tiny_engine
-
+def _train_args(tmp_path, updates: int, *overrides: str) -> argparse.Namespace:
+    """``aifnav train outcome`` on a tiny dataset and f, evaluated every 2 updates."""
     data = make_dataset(tmp_path / "data", episodes=3, steps=30)
     fdir = tmp_path / "f"
     checkpoint.save(fdir, _feature(), {"kind": "feature", "model": _feature().cfg.model_dump(
         mode="json")}, 0)
-    out = tmp_path / "outcome"
-    args = argparse.Namespace(data=[str(data)], feature=str(fdir), out=str(out), resume=False,
-                              updates=4, threads=1,
+    return argparse.Namespace(data=[str(data)], feature=str(fdir), out=str(tmp_path / "outcome"),
+                              resume=False, updates=updates, threads=1,
                               overrides=[*TINY, "feature_dim=8", "horizon=8", "batch_size=4",
-                                         "eval_windows=8", "ckpt_every=2"])
+                                         "eval_windows=8", "ckpt_every=2", *overrides])
+
+
+def test_train_outcome_cli_round_trip_and_the_engine_reads_it(tmp_path):
+    from worldmodel_util import tiny_engine
+
+    args = _train_args(tmp_path, 4, "keep_best=false")
+    out, fdir = tmp_path / "outcome", tmp_path / "f"
     assert train_outcome.run(args) == 0
     info = checkpoint.read_meta(out)
     assert info["kind"] == "outcome" and info["step"] == 4
@@ -129,6 +134,31 @@ def test_train_outcome_cli_round_trip_and_the_engine_reads_it(tmp_path):
         engine.outcome_terms(rgb[:1], np.zeros((2, 5, 2), np.float32), goal)
     with pytest.raises(RuntimeError, match="no outcome model"):
         base.outcome_terms(rgb, np.zeros((2, 5, 2), np.float32), goal)
+
+
+def test_the_kept_checkpoint_has_the_least_held_out_loss_and_training_stops_after_patience(
+        tmp_path):
+    """By default the trainer keeps the evaluation with the least held-out loss, not the last,
+    and stops ``patience`` evaluations after it; a resumed run must beat the kept one."""
+    import csv
+
+    # a step size that cannot settle: the held-out loss soon stops falling
+    args, out = _train_args(tmp_path, 200, "patience=2", "lr=3.0"), tmp_path / "outcome"
+    assert train_outcome.run(args) == 0
+    rows = [r for r in csv.DictReader(open(out / "loss.csv")) if r["held_loss"]]
+    held = {int(r["step"]): float(r["held_loss"]) for r in rows}
+    kept = min(held, key=held.get)
+    meta = checkpoint.read_meta(out)
+    assert meta["step"] == meta["best_step"] == kept
+    assert meta["eval"]["held_loss"] == pytest.approx(held[kept], abs=1e-4)
+    assert max(held) == kept + 2 * 2 < 200  # stopped two evaluations after the least
+    assert all(held[s] >= held[kept] for s in held if s > kept)
+
+    # resumed: the kept checkpoint is the one to beat, so a worse evaluation does not replace it
+    args.resume, args.updates = True, 200
+    assert train_outcome.run(args) == 0
+    again = checkpoint.read_meta(out)
+    assert again["eval"]["held_loss"] <= held[kept] + 1e-9
 
 
 def test_a_stricter_bump_preference_rescores_the_same_predicted_bump():

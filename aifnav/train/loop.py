@@ -221,6 +221,11 @@ class TrainLoop:
                         ema_model=self.ema.model if self.ema is not None else None,
                         ema_step=self.ema.step if self.ema is not None else None,
                         state_dir=self.state_dir)
+        self.save_curves()
+
+    def save_curves(self) -> None:
+        """loss.csv and loss.png only: the checkpoint stays as it was."""
+        self.out.mkdir(parents=True, exist_ok=True)
         write_csv(self.csv_path, self.rows, self.csv_fields)
         plot_curves(self.out / "loss.png", self.panels(self.rows), self.title)
 

@@ -15,6 +15,11 @@ are few windows beside the roaming data's, and they are the questions a decision
 last ``counterfactual_held_out`` candidate episodes of each are held out. ``--init DIR`` starts from
 a trained outcome checkpoint (weights and optimizer state) with the step count at 0.
 
+The checkpoint kept is the evaluation with the least held-out loss (``held_loss``, and with
+counterfactual data ``cf_loss`` weighted as a batch weighs it), not the last: training stops after
+``patience`` evaluations without a new least, and ``--resume`` continues from the kept update.
+``keep_best=false`` keeps the last.
+
 Held-out metrics at horizons 8 / 32 / 64: ``feat_ratio_k`` = MSE(f̂_k, f(o_{t+k})) divided by
 the MSE of predicting no change, f(o_t) (< 1: it knows where the commands take the robot), and
 ``bump_auc``: the area under the ROC of p̂ against the recorded bumps (0.5 = chance). On held-out
@@ -53,8 +58,9 @@ log = logging.getLogger(__name__)
 HORIZONS = (8, 32, 64)
 CF_METRICS = ["cf_feat_ratio_32", "cf_bump_auc", "cf_bump_rank", "cf_ext_rank",
               "cf_pick_blocked", "cf_random_blocked", "cf_least_blocked"]
-CSV_FIELDS = ["step", "loss", "feature", "bump", *[f"feat_ratio_{k}" for k in HORIZONS],
-              "bump_auc", *CF_METRICS, "seconds"]
+CSV_FIELDS = ["step", "loss", "feature", "bump", "held_loss",
+              *[f"feat_ratio_{k}" for k in HORIZONS], "bump_auc", "cf_loss", *CF_METRICS,
+              "seconds"]
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -158,12 +164,18 @@ def auc(score: np.ndarray, label: np.ndarray) -> float:
 
 
 @torch.inference_mode()
-def evaluate(model, sources, picks, horizon: int) -> dict:
+def objective(f_hat, f, logit, b, bump_weight: float) -> torch.Tensor:
+    """The training loss: feature MSE + ``bump_weight`` × the bump's binary cross-entropy."""
+    return (f_hat - f).pow(2).mean() + bump_weight * F.binary_cross_entropy_with_logits(logit, b)
+
+
+@torch.inference_mode()
+def evaluate(model, sources, picks, horizon: int, bump_weight: float = 1.0) -> dict:
     model.eval()
     x, a, f, b, now = batch(sources, picks, horizon)
     f_hat, logit = model(x, a)
     model.train()
-    res = {}
+    res = {"held_loss": float(objective(f_hat, f, logit, b, bump_weight))}
     for k in HORIZONS:
         if k <= horizon:
             err = (f_hat[:, k - 1] - f[:, k - 1]).pow(2).mean()
@@ -174,7 +186,8 @@ def evaluate(model, sources, picks, horizon: int) -> dict:
 
 
 @torch.inference_mode()
-def evaluate_counterfactual(model, feature, sources: list[Source], horizon: int) -> dict:
+def evaluate_counterfactual(model, feature, sources: list[Source], horizon: int,
+                            bump_weight: float = 1.0) -> dict:
     """The ``cf_*`` metrics over every held-out candidate episode (module docstring)."""
     model.eval()
     picks = [(i, int(a) + 1) for i, s in enumerate(sources) for a in s.held[:, 0]]
@@ -184,7 +197,8 @@ def evaluate_counterfactual(model, feature, sources: list[Source], horizon: int)
     k = min(32, horizon) - 1
     res = {"cf_feat_ratio_32": float((f_hat[:, k] - f[:, k]).pow(2).mean()
                                      / (now - f[:, k]).pow(2).mean().clamp_min(1e-12)),
-           "cf_bump_auc": auc(logit.flatten().numpy(), b.flatten().numpy())}
+           "cf_bump_auc": auc(logit.flatten().numpy(), b.flatten().numpy()),
+           "cf_loss": float(objective(f_hat, f, logit, b, bump_weight))}
     p_bump, blocked = torch.sigmoid(logit).mean(1).numpy(), b.mean(1).numpy()
     # Goals: the true end frame of a candidate of another decision (fixed permutation).
     ends = f[:, -1]
@@ -239,12 +253,11 @@ def run(args: argparse.Namespace) -> int:
             "counterfactual": [str(d) for d in cf],
             "feature_checkpoint": str(args.feature), "parameters": count_parameters(model)}
     loop = TrainLoop(out, model, opt, meta, total=tcfg.updates, csv_fields=CSV_FIELDS,
-                     panels=columns(["loss", "feat_ratio_32", "bump_auc",
+                     panels=columns(["loss", "held_loss", "feat_ratio_32", "bump_auc",
                                      *(["cf_bump_rank", "cf_pick_blocked"] if cf else [])]),
                      title="outcome model", desc="train outcome")
-    if resume:
-        loop.resume()
-    elif getattr(args, "init", None):
+    resumed = loop.resume() if resume else None
+    if not resume and getattr(args, "init", None):
         _, weights = load_state(args.init, "model")
         model.load_state_dict(weights)
         load_optimizer(args.init, opt)
@@ -260,24 +273,51 @@ def run(args: argparse.Namespace) -> int:
             f_hat, logit = model(x, a)
             feat = (f_hat - f).pow(2).mean()
             bump = F.binary_cross_entropy_with_logits(logit, b)
-            loss = feat + tcfg.bump_weight * bump
+            loss = feat + tcfg.bump_weight * bump  # = objective(), its parts kept for the CSV
             return loss, {"loss": float(loss.detach()), "feature": float(feat.detach()),
                           "bump": float(bump.detach())}
 
         return [update]
 
     res: dict = {}
+    best = {"loss": float("inf"), "step": loop.step, "since": 0, "stop": False}
+    if resumed and "held_loss" in resumed.get("eval", {}):  # the kept one is the one to beat
+        best["loss"] = held_objective(resumed["eval"], tcfg, bool(cf_sources))
 
     def end_round(last: bool) -> None:
         nonlocal res
         if loop.step % tcfg.ckpt_every == 0 or last:
-            res = evaluate(model, sources, held, tcfg.horizon)
+            now = evaluate(model, sources, held, tcfg.horizon, tcfg.bump_weight)
             if cf_sources:
-                res.update(evaluate_counterfactual(model, feature, cf_sources, tcfg.horizon))
-            loop.rows[-1].update({k: f"{v:.4f}" for k, v in res.items()})
-            loop.save(eval=res)
-            log.info("update %d: held-out %s", loop.step, res)
+                now.update(evaluate_counterfactual(model, feature, cf_sources, tcfg.horizon,
+                                                   tcfg.bump_weight))
+            loop.rows[-1].update({k: f"{v:.4f}" for k, v in now.items()})
+            loss = held_objective(now, tcfg, bool(cf_sources))
+            log.info("update %d: held-out %s", loop.step, now)
+            if not tcfg.keep_best or loss < best["loss"]:
+                best.update(loss=loss, step=loop.step, since=0)
+                res = now
+                loop.save(eval=res, best_step=loop.step)
+                return
+            best["since"] += 1
+            loop.save_curves()  # the kept checkpoint stays the one with the least held-out loss
+            if tcfg.patience and best["since"] >= tcfg.patience:
+                best["stop"] = True
+                log.info("stopping at update %d: no held-out gain in %d evaluations; kept "
+                         "update %d (held-out loss %.4f)", loop.step, best["since"], best["step"],
+                         best["loss"])
 
-    loop.run((one_update(s) for s in itertools.count(loop.step)), end_round)
-    log.info("done: %d updates, %.0f s; held-out %s", loop.step, loop.seconds, res)
+    updates = itertools.takewhile(lambda _: not best["stop"], itertools.count(loop.step))
+    loop.run((one_update(s) for s in updates), end_round)
+    log.info("done: %d updates, %.0f s; kept update %d, held-out %s", loop.step, loop.seconds,
+             best["step"], res)
     return 0
+
+
+def held_objective(res: dict, tcfg: OutcomeTrainConfig, with_cf: bool) -> float:
+    """The held-out loss the kept checkpoint is chosen by: the training objective, its roaming
+    and counterfactual windows weighted as a batch weighs them."""
+    if not with_cf:
+        return res["held_loss"]
+    w = tcfg.counterfactual_fraction
+    return (1.0 - w) * res["held_loss"] + w * res["cf_loss"]

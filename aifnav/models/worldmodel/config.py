@@ -252,4 +252,10 @@ class OutcomeTrainConfig(_Strict):
     counterfactual_held_out: int = Field(default=64, ge=0)
     eval_windows: int = Field(default=256, ge=1)
     ckpt_every: int = Field(default=500, ge=1)
+    # the checkpoint kept is the one with the least held-out loss (the training objective on the
+    # held-out windows), and training stops after ``patience`` evaluations without a new least
+    # (0: never early). Fine-tuning the roaming model on 46k steps of its own use overfit within
+    # the default updates (held-out bump AUC 0.84 at 1,000, 0.78 at 4,000: results/nav/own)
+    keep_best: bool = True
+    patience: int = Field(default=4, ge=0)
     seed: int = 0
