@@ -47,6 +47,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
                           "outcome models on held-out candidates (collect outcomes data)"),
     ("eval", "collisions"): ("aifnav.eval.collisions",
                              "where a navigation run's collisions come from (sim)"),
+    ("eval", "stuck"): ("aifnav.eval.stuck",
+                        "why failed trials stay near their goal: the preference's pull (sim)"),
     ("eval", "contacts"): ("aifnav.eval.contacts",
                            "what a navigation run's robot touched, part by part and how high"),
     ("eval", "preference"): ("aifnav.eval.preference",

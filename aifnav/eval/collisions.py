@@ -100,6 +100,19 @@ def rescore(G: np.ndarray, bump: np.ndarray, logged: float, eps: float) -> np.nd
     return G - bump.mean(-1) + expected_surprise(p, eps).mean(-1)
 
 
+def logged_trials(run: Path):
+    """Each trial row of method folder ``run`` with its decision log's path; a trial without
+    one is left out, with a warning."""
+    for line in (run / "trials.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        spec = row["spec"]
+        path = run / "decisions" / f"case_{spec['case_id']}_{spec['trial']}.npz"
+        if not path.exists():
+            log.warning("%s: no decision log %s, trial left out", run, path.name)
+            continue
+        yield row, path
+
+
 def analyse_run(run: Path, rooms: Rooms, steps: int, preferences=(),
                 logged: float = 0.01) -> dict:
     """Every decision of one method folder → counts per kind, bounds, the re-drive check and, per
@@ -111,13 +124,8 @@ def analyse_run(run: Path, rooms: Rooms, steps: int, preferences=(),
     margins = []  # traded decisions: predicted bump of the chosen minus the safest bump-free
     picked = random = least = counted = onsets = 0.0
     decisions = 0
-    for line in (run / "trials.jsonl").read_text().splitlines():
-        row = json.loads(line)
+    for row, path in logged_trials(run):
         spec = row["spec"]
-        path = run / "decisions" / f"case_{spec['case_id']}_{spec['trial']}.npz"
-        if not path.exists():
-            log.warning("%s: no decision log %s, trial left out", run, path.name)
-            continue
         counted += row["collisions"]
         variant = spec.get("variant", "main")
         room = rooms(variant)
