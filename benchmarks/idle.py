@@ -12,8 +12,10 @@ id of the plan whose step ended with it, '' when no plan step was due (the robot
 the share of steps with no plan step from the first plan step to the end of the episode; the wait
 for the very first plan (the robot starts at rest) is reported apart. Idle steps are split by what
 came before them: a plan that ran all its T_a steps (the next plan was late: what overlap is
-for), or a plan cut short (the bridge dropped it: the dead-man's 0.3 s heartbeat lease lapsed,
-or a producer's liveliness token went) and the decision that follows.
+for), a plan that ended at its own contact onset (``stop_on_bump``: the re-plan from where the
+reflex left the robot, by design), or another plan cut short (the bridge dropped it: the
+dead-man's 0.3 s heartbeat lease lapsed, or a producer's liveliness token went) and the decision
+that follows.
 
 ``old``: ``--overlap 0``, the next decision starts when the running plan has ended, so the robot
 waits for every decision. ``adaptive``: the default, the next decision starts while the running
@@ -40,8 +42,8 @@ import numpy as np
 from aifnav import presets, transport
 from aifnav.client import Client
 from aifnav.eval.nav import in_goal_fn
+from aifnav.eval.plan_runs import bump_ends, idle_by_cause, runs_of
 from aifnav.eval.plan_runs import complete as _complete
-from aifnav.eval.plan_runs import idle_causes, runs_of
 from aifnav.eval.trial import TrialSpec, render_goal
 from aifnav.method import DEFAULT_METHOD, METHODS, resolve
 from aifnav.sim.patterns import CASES, PATTERNS
@@ -96,13 +98,13 @@ def episode(overlap: str, case_id: int, max_steps: int, models: str | None, logs
                      goal_pattern=case.goal, episode=1)
     stack_spec = StackSpec(method=resolve(name, overrides=OVERLAPS[overlap]), lockstep=False,
                            lease_ms=lease_ms).with_(models=models)
-    seen: dict[int, str] = {}  # step → plan id ('' = no plan step ran)
+    seen: dict[int, tuple[str, bool]] = {}  # step → (plan id, '' = none ran; contact onset)
     lock = threading.Lock()
 
     def on_obs(obs) -> None:
         if obs.episode == spec.episode:
             with lock:
-                seen[obs.step] = obs.plan_id
+                seen[obs.step] = (obs.plan_id, bool(obs.collision))
 
     with Stack(stack_spec, logs) as stack, transport.open_session(
             transport.local_config(connect=stack.endpoint, mode="client")) as session:
@@ -115,19 +117,23 @@ def episode(overlap: str, case_id: int, max_steps: int, models: str | None, logs
             client.close()
     with lock:
         steps = sorted(k for k in seen if k > 0)  # obs k: the step k-1 → k
-        ids = [seen[k] for k in steps]
+        ids = [seen[k][0] for k in steps]
+        bumps = [seen[k][1] for k in steps]
     first = next((i for i, pid in enumerate(ids) if pid), len(ids))
     driving = ids[first:]
     runs = runs_of(driving)
-    waiting, stopped = idle_causes(runs)
+    # a plan that ended at its own contact onset (stop_on_bump) is re-planned from where the
+    # reflex left the robot: counted apart, it is neither late nor a safety stop
+    causes = idle_by_cause(runs, bump_ends(driving, bumps[first:]))
+    waiting, stopped, after_bump = causes["waiting"], causes["stopped"], causes["after_bump"]
     timings = [reports[n] for n in sorted(reports)]
     totals = [t["total"] / 1e3 for t in timings]
     ahead = [t.get("ahead", 0.0) / 1e3 / presets.DT for t in timings]
     return {"overlap": overlap, "case": case_id, "success": success,
-            "steps": len(driving), "idle_steps": waiting + stopped,
-            "idle_pct": 100.0 * (waiting + stopped) / max(1, len(driving)),
+            "steps": len(driving), "idle_steps": waiting + stopped + after_bump,
+            "idle_pct": 100.0 * (waiting + stopped + after_bump) / max(1, len(driving)),
             "waiting_steps": waiting, "waiting_pct": 100.0 * waiting / max(1, len(driving)),
-            "stopped_steps": stopped,
+            "stopped_steps": stopped, "after_bump_steps": after_bump,
             "cut_plans": sum(1 for pid, n in runs[:-1]
                                 if pid and (pid.startswith("stop-") or n < presets.T_A)),
             "longest_wait_steps": max((n for i, (pid, n) in enumerate(runs)
@@ -146,15 +152,18 @@ def busy_loop() -> subprocess.Popen:
 
 def table(rows: list[dict]) -> str:
     head = ("| load | overlap | steps | idle % | waiting for a plan: steps (%) | longest wait "
-            "(steps) | plans cut short: count, idle steps after | first plan after (s) | decisions "
+            "(steps) | plans cut short: count, idle steps after | … of them after the plan's own "
+            "bump | first plan after (s) | decisions "
             "| decision p50 / p90 / max (s) | started ahead (median steps) | load avg start / "
             "end |")
-    lines = [head, "|" + "---|" * 12]
+    lines = [head, "|" + "---|" * 13]
     for r in rows:
         d = " / ".join(f"{x:.2f}" for x in r["decision_s"]) or "–"
         lines.append(f"| {r['load']} | {r['overlap']} | {r['steps']} | {r['idle_pct']:.1f} | "
                      f"{r['waiting_steps']} ({r['waiting_pct']:.1f}) | "
-                     f"{r['longest_wait_steps']} | {r['cut_plans']}, {r['stopped_steps']} | "
+                     f"{r['longest_wait_steps']} | {r['cut_plans']}, "
+                     f"{r['stopped_steps'] + r.get('after_bump_steps', 0)} | "
+                     f"{r.get('after_bump_steps', '–')} | "
                      f"{r['first_plan_s']:.1f} | {r['decisions']} | {d} | "
                      f"{r['ahead_steps_median']:.0f} | {r['loadavg_1min_start']:.1f} / "
                      f"{r['loadavg_1min_end']:.1f} |")

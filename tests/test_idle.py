@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from benchmarks.idle import idle_causes, runs_of
+from aifnav.eval.plan_runs import idle_causes, runs_of
 
 
 def test_idle_after_a_whole_plan_is_waiting_and_after_a_cut_plan_is_a_safety_stop():
