@@ -17,6 +17,8 @@ from aifnav.eval import belief as bl
 from aifnav.sim import patterns as pt
 from aifnav.sim.layout import RECESS_X, ROOM_L, ROOM_W
 from aifnav.sim.room import Room
+from tests import views_util
+from tests.views_util import view_distances
 
 ALIKE = 0.2  # ‖Δ‖² under which two views count as the same to the bound
 APART = 2.0  # ‖Δ‖² over which a view names its half
@@ -34,28 +36,17 @@ def room():
 
 @pytest.fixture(scope="module")
 def d2(room):
-    """‖Δ‖² between a pose's view and its twin's, each render made once."""
-    cache: dict = {}
-
-    def thumb(p):
-        key = tuple(round(v, 6) for v in p)
-        if key not in cache:
-            cache[key] = bl.thumbnail(room.render(p))
-        return cache[key]
-
-    return lambda p: float(((thumb(p) - thumb(twin(p))) ** 2).sum())
+    """‖Δ‖² between a pose's view and its twin's."""
+    dist = view_distances(room, lambda p: [twin(p)])
+    return lambda p: float(dist(p)[0])
 
 
 def starts(exploration: bool):
-    return [pt.pattern(c.start) for c in pt.CASES_SIGN[::3] if c.exploration == exploration]
+    return views_util.starts("aliased-sign", exploration)
 
 
 def test_the_cases_keep_the_papers_structure():
-    assert sorted(pt.PATTERNS_SIGN) == list(range(28, 37))
-    assert [c.case_id for c in pt.CASES_SIGN] == list(range(55, 73))
-    assert pt.CASE_SETS["aliased-sign"] is pt.CASES_SIGN
-    assert pt.CASE_VARIANTS["aliased-sign"] == "aliased-sign"
-    assert sum(c.exploration for c in pt.CASES_SIGN) == 9
+    views_util.check_case_structure("aliased-sign", pt.PATTERNS_SIGN, 28, 55)
     assert {p.x for p in starts(True)} == {RECESS_X}  # every Exp start on the recesses' axis
 
 

@@ -208,8 +208,9 @@ def test_goal_area():
     assert in_goal_area(PATTERNS_B[17].pose, 17)  # the held-out set's goals, by their ids
     assert in_goal_area((2.35, 1.65, -math.pi / 2), 25)  # the aliased setting's, 19-27
     assert in_goal_area((2.45, 0.85, -2.55), 34)  # the signpost setting's, 28-36
+    assert in_goal_area((3.65, 1.0, -math.pi / 2), 43)  # the square setting's, 37-45
     with pytest.raises(ValueError, match="pattern must be one of"):
-        in_goal_area(g.pose, 37)
+        in_goal_area(g.pose, 46)
 
 
 def test_random_poses_are_free_and_seeded(room):

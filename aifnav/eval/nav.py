@@ -14,9 +14,13 @@ Settings (paper Sections IV-G, IV-J):
 - ``aliased-sign`` (issue 21): 18 cases in the signpost room (``patterns.CASES_SIGN``), its two
   cues off the natural paths: from the Exp starts only a deliberate look at a niche in a side
   wall tells the halves apart, and the two halves put the goal on opposite sides.
+- ``aliased-square`` (issue 21): 18 cases in the square room (``patterns.CASES_SQUARE``), four
+  places alike to camera and LiDAR: from the Exp starts in its middle only a look into a niche
+  tells them apart; its own step limit, 500 (``SETTING_MAX_STEPS``).
 
 Each trial drives the running services over Zenoh (or a stack this command launches with
-``--launch``), sim in lockstep, 1000-step limit, success = goal area entered. Results append to
+``--launch``), sim in lockstep, 1000-step limit (or the setting's own; ``--max-steps``, written
+in every row), success = goal area entered. Results append to
 ``trials.jsonl`` as they finish (with every decision: its step, the true pose, the chosen
 candidate, per-candidate EFE terms and G); the arrays behind each decision (candidates, per-step
 terms) go to ``decisions/case_<case>_<trial>.npz`` beside it. A rerun skips finished trials.
@@ -86,7 +90,21 @@ BOUNDS = {"random": "bound: random pick among the candidates",
           "belief": "bound: information about the pose + expected path distance over a pose "
                     "belief (perfect camera model)",
           "belief-extrinsic": "bound: the expected path distance over the pose belief alone"}
-SETTINGS = ("main", "main-b", "random", "unseen", "aliased", "aliased-sign")
+SETTINGS = ("main", "main-b", "random", "unseen", "aliased", "aliased-sign", "aliased-square")
+MAX_STEPS = 1000  # the step limit of a trial (the paper's), unless its setting has its own
+# a setting's own step limit, where exploring pays only against a budget: in the square room a
+# robot that does not look wanders in the middle, where nothing tells the four places apart,
+# and would find its goal by chance given the paper's 1000 steps; a look and the trip to the
+# goal fit in SETTING_MAX_STEPS (results/nav/aliased-square/README.md)
+SETTING_MAX_STEPS = {"aliased-square": 500}
+
+
+def max_steps_of(setting: str, max_steps: int | None = None) -> int:
+    """The step limit of a trial of ``setting``: ``max_steps`` (--max-steps) when given, else
+    the setting's own (SETTING_MAX_STEPS), else MAX_STEPS."""
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be ≥ 1, got {max_steps}")
+    return max_steps if max_steps is not None else SETTING_MAX_STEPS.get(setting, MAX_STEPS)
 
 
 def trial_seed(seed: int, case_id: str, trial: int) -> int:
@@ -287,7 +305,9 @@ def _interrupt(*_) -> None:
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--setting", choices=SETTINGS, default="main")
     parser.add_argument("--trials", type=int, default=2, help="trials per case")
-    parser.add_argument("--max-steps", type=int, default=1000)
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help=f"a trial's step limit (default: the setting's own, "
+                             f"{SETTING_MAX_STEPS}, else {MAX_STEPS}); written in every row")
     parser.add_argument("--out", default="results/nav")
     parser.add_argument("--launch", action="store_true",
                         help="start the method's whole stack as processes (else use running ones)")
@@ -380,6 +400,13 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"{out} holds trials with the collision monitor "
                          f"{'on' if True in had else 'off'}: use --{'' if True in had else 'no-'}"
                          f"monitor or another --out")
+    max_steps = max_steps_of(args.setting, args.max_steps)
+    # rows from before the limit was written ran under the paper's MAX_STEPS unless told
+    # otherwise: only rows that name theirs are checked
+    limits = {int(r["max_steps"]) for r in done.values() if "max_steps" in r}
+    if limits and limits != {max_steps}:
+        raise SystemExit(f"{out} holds trials with a step limit of {sorted(limits)}, not "
+                         f"--max-steps {max_steps}: use that limit or another --out")
     specs = trial_specs(args.setting, args.trials, args.seed, cfg.policy.kind, args.kidnap)
     todo = [s for s in specs if (s.case_id, s.trial) not in done]
     if args.cases is not None:
@@ -410,10 +437,10 @@ def run(args: argparse.Namespace) -> int:
                 stack.check()
             goal_rgb = render_goal(spec.goal, spec.goal_variant)
             result = run_with_retries(client, spec, goal_rgb, lambda: next(ids),
-                                      args.max_steps, in_goal_fn(spec), recorder=recorder)
+                                      max_steps, in_goal_fn(spec), recorder=recorder)
             row = {**result.row(), "method": cfg.name, "method_label": cfg.label(),
                    "setting": args.setting, "contact": args.contact, "monitor": args.monitor,
-                   "seed": args.seed,
+                   "seed": args.seed, "max_steps": max_steps,
                    "reports": result.reports}
             with jsonl.open("a") as fh:
                 fh.write(json.dumps(row) + "\n")

@@ -230,10 +230,68 @@ def aliased_sign_items() -> list[Item]:
     return items
 
 
-VARIANTS = ("main", "unseen", "aliased", "aliased-sign")
+# The square room (issue 21, ``aliased-square``): four places alike, so that a blind guess is
+# right a quarter of the time (two look-alike halves, as above, allow a blind guess one half and
+# cannot show a 30-point gap over all trials). A partition fills the room's north end from
+# wall to ceiling and leaves a square of SQUARE m, whose four sides are lined alike, and every
+# item has three twins turned by 90°, 180° and 270° about the square's centre (``turn``), the
+# lights turned alike too (``scene``'s "square" finish). Each side, counter-clockwise:
+# - a signpost niche in its middle (two wardrobes, 0.8 m apart) and, nearer the next corner,
+#   a goal niche of the same make (it shares the signpost niche's second wardrobe), each with a
+#   12 cm kerb across its mouth (under the LiDAR's plane, 0.193 m);
+# - on the floor of each niche a mat, a different one in each of the four signpost niches and
+#   in each of the four goal niches (one of each bare): one look into any niche names the
+#   place, log 4 nats, and a goal image (a look into a goal niche) names its place too.
+# A camera 0.35 m up sees over a kerb to the floor of a 0.6 m deep niche only from within about
+# 0.8 m of it: from the middle of the square not one pixel of a mat shows. So from a start
+# there a robot must go and look; a signpost niche is the nearest look (1.3 m from the centre,
+# a goal niche 1.9 m), and a blind guess drives to a goal niche that is wrong three times in
+# four, and a corner or the far side of the square away from the right one.
+SQUARE = ROOM_W  # m: the square's side, the room's width
+SQUARE_CENTRE = (SQUARE / 2, SQUARE / 2)
+# the mats of the four signpost niches and of the four goal niches, south, east, north, west
+# (None: bare), the most contrast on the dark floor within each set
+SQUARE_SIGN_MATS = ("white", "yellow", "red", None)
+SQUARE_GOAL_MATS = ("orange", "blue", "black", None)
+SQUARE_SIGN_X = SQUARE / 2  # a signpost niche's axis, along the south wall (the others: turned)
+SQUARE_GOAL_X = SQUARE_SIGN_X + 2 * (NICHE_HALF_W + WARDROBE_HALF_W)  # a goal niche's axis
+TALL_KERB = 1  # the kerb style of the square's niches (scene.KERB_SIZES)
+
+
+def turn(item: Item, k: int) -> Item:
+    """``item`` turned by ``k`` quarter turns counter-clockwise about the square's centre."""
+    cx, cy = SQUARE_CENTRE
+    x, y, yaw = item.x, item.y, item.yaw
+    for _ in range(k % 4):
+        x, y, yaw = cx - (y - cy), cy + (x - cx), yaw + math.pi / 2
+    return replace(item, name=f"{item.name}_{k % 4}", x=x, y=y,
+                   yaw=math.atan2(math.sin(yaw), math.cos(yaw)))
+
+
+def aliased_square_items() -> list[Item]:
+    """Every placement of the square room: the partition, one side turned four times, and the
+    mats."""
+    off = NICHE_HALF_W + WARDROBE_HALF_W
+    side = [Item("wardrobe", f"wardrobe_{k}", x, 0.3, math.pi / 2) for k, x in
+            enumerate((SQUARE_SIGN_X - off, SQUARE_SIGN_X + off, SQUARE_GOAL_X + off))]
+    # against the wardrobes' fronts (0.6 m from the wall)
+    side += [Item("kerb", f"kerb_{name}", x, 0.63, math.pi / 2, style=TALL_KERB)
+             for name, x in (("sign", SQUARE_SIGN_X), ("goal", SQUARE_GOAL_X))]
+    items = [Item("partition", "partition", ROOM_W / 2, (SQUARE + ROOM_L) / 2, -math.pi / 2)]
+    items += [turn(it, k) for k in range(4) for it in side]
+    for name, x, mats in (("sign", SQUARE_SIGN_X, SQUARE_SIGN_MATS),
+                          ("goal", SQUARE_GOAL_X, SQUARE_GOAL_MATS)):
+        items += [turn(Item("sign", f"mat_{name}", x, 0.0, math.pi / 2, color=c, style=2), k)
+                  for k, c in enumerate(mats) if c is not None]
+    return items
+
+
+VARIANTS = ("main", "unseen", "aliased", "aliased-sign", "aliased-square")
 # how walls, floor and light are finished: "office" (tinted walls, textured floor, slanted
-# daylight) or "plain" (alike in every direction: what the aliased room's symmetry needs)
-FINISH = {"main": "office", "unseen": "office", "aliased": "plain", "aliased-sign": "plain"}
+# daylight), "plain" (alike in every direction: what the aliased room's symmetry needs) or
+# "square" (plain, its lights turned alike about the square's centre)
+FINISH = {"main": "office", "unseen": "office", "aliased": "plain", "aliased-sign": "plain",
+          "aliased-square": "square"}
 
 
 def finish_for(variant: str) -> str:
@@ -243,13 +301,15 @@ def finish_for(variant: str) -> str:
 def items_for(variant: str = "main") -> list[Item]:
     """Placements of ``variant``: ``main`` | ``unseen`` (adds the blue and yellow stools) |
     ``aliased`` (two halves alike but for one cue, :func:`aliased_items`) | ``aliased-sign``
-    (the same, its cues off the natural paths, :func:`aliased_sign_items`), each
+    (the same, its cues off the natural paths, :func:`aliased_sign_items`) |
+    ``aliased-square`` (four places alike, :func:`aliased_square_items`), each
     optionally followed by colour swaps ``+swap:<stool>=<colour>``, e.g. ``main+swap:red_a=blue``.
     """
     base, *mods = variant.split("+")
     if base not in VARIANTS:
         raise ValueError(f"variant must start with one of {VARIANTS}, got {variant!r}")
-    builders = {"aliased": aliased_items, "aliased-sign": aliased_sign_items}
+    builders = {"aliased": aliased_items, "aliased-sign": aliased_sign_items,
+                "aliased-square": aliased_square_items}
     items = builders.get(base, base_items)()
     if base == "unseen":
         items += list(UNSEEN_STOOLS)

@@ -162,17 +162,45 @@ PATTERNS_SIGN: dict[int, Pattern] = {
 START_PATTERNS_SIGN = (28, 29, 30, 31, 32, 33)
 GOAL_PATTERNS_SIGN = (34, 35, 36)
 CASES_SIGN: list[Case] = _cases(55, PATTERNS_SIGN, START_PATTERNS_SIGN, GOAL_PATTERNS_SIGN)
+# The square setting (issue 21, ``aliased-square``), in the square room
+# (``layout.aliased_square_items``): four places alike, each niche's mat seen only from within
+# about 0.8 m of its kerb. Three start places, each an Exp pose in the middle of the square
+# and a NoExp pose looking into a signpost niche, as in the signpost setting.
+# - Exp ("wall"): within 0.35 m of the square's centre, where no turn in place shows a pixel of
+#   any mat (thumbnail distance to each of the three twin views < 0.05), so the belief holds
+#   four places alike; a look into the nearest signpost niche is 1.0–1.4 m away. Aq and Cq
+#   stand off the centre towards the south and the north goal niche, Bq at the centre.
+# - NoExp ("interior"): looking into a signpost niche from 0.34 m before its kerb: the white
+#   mat (Aq), the yellow (Bq), the bare niche (Cq), each view at least 3 from its twins'.
+# - Goals: looking into the goal niches of the south, east and north sides (orange, blue,
+#   black mats); the west goal niche, bare, is no goal.
+PATTERNS_SQUARE: dict[int, Pattern] = {
+    37: Pattern("Aq-sign", 2.35, 1.0, -math.pi / 2, "interior"),
+    38: Pattern("Aq-open", 2.6, 2.1, 0.0, "wall"),
+    39: Pattern("Bq-sign", 3.7, 2.35, 0.0, "interior"),
+    40: Pattern("Bq-centre", 2.35, 2.35, math.pi / 4, "wall"),
+    41: Pattern("Cq-bare", 1.0, 2.35, math.pi, "interior"),
+    42: Pattern("Cq-open", 2.1, 2.6, math.pi, "wall"),
+    43: Pattern("goal-orange", 3.65, 1.0, -math.pi / 2, "goal"),
+    44: Pattern("goal-blue", 3.7, 3.65, 0.0, "goal"),
+    45: Pattern("goal-black", 1.05, 3.7, math.pi / 2, "goal"),
+}
+START_PATTERNS_SQUARE = (37, 38, 39, 40, 41, 42)
+GOAL_PATTERNS_SQUARE = (43, 44, 45)
+CASES_SQUARE: list[Case] = _cases(73, PATTERNS_SQUARE, START_PATTERNS_SQUARE,
+                                  GOAL_PATTERNS_SQUARE)
 # every case set by the name eval nav's --setting gives it, and the room variant it runs in
 CASE_SETS: dict[str, list[Case]] = {"main": CASES, "main-b": CASES_B, "aliased": CASES_ALIASED,
-                                    "aliased-sign": CASES_SIGN}
+                                    "aliased-sign": CASES_SIGN, "aliased-square": CASES_SQUARE}
 CASE_VARIANTS: dict[str, str] = {"main": "main", "main-b": "main", "aliased": "aliased",
-                                 "aliased-sign": "aliased-sign"}
+                                 "aliased-sign": "aliased-sign",
+                                 "aliased-square": "aliased-square"}
 # the patterns drawn on each room variant's map
 VARIANT_PATTERNS: dict[str, dict[int, Pattern]] = {
     "main": PATTERNS, "unseen": PATTERNS, "aliased": PATTERNS_ALIASED,
-    "aliased-sign": PATTERNS_SIGN}
+    "aliased-sign": PATTERNS_SIGN, "aliased-square": PATTERNS_SQUARE}
 ALL_PATTERNS: dict[int, Pattern] = {**PATTERNS, **PATTERNS_B, **PATTERNS_ALIASED,
-                                    **PATTERNS_SIGN}
+                                    **PATTERNS_SIGN, **PATTERNS_SQUARE}
 
 # Unseen-obstacle setting (paper Section IV-F): the two cases whose start and goal views both
 # show a stool. Their conditions, as Room variants for the trial and for rendering the goal:

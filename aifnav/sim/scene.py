@@ -28,6 +28,8 @@ from aifnav.sim.layout import (
     ROOM_H,
     ROOM_L,
     ROOM_W,
+    SQUARE,
+    SQUARE_CENTRE,
     TABLE_LEN,
     TABLE_WID,
     Item,
@@ -233,16 +235,35 @@ def sign_parts(color: str, style: int) -> list[Part]:
             _box(0.008, hw, hh, 0.008, 0, z, COLORS[color], collide=False)]
 
 
-# a kerb's (half depth, half height), m: 8 cm high, under the LiDAR's plane (0.193 m), so that the
-# camera sees a niche's floor only from close by (from the room's axis, 1.7 m off, it hides all
-# but the back 10 cm of the floor behind it)
-KERB_HALF = (0.03, 0.04)
+# a kerb's (half depth, half height), m, by its style, under the LiDAR's plane (0.193 m), so
+# that the camera sees a niche's floor only from close by: 0, 8 cm high (from the signpost
+# room's axis, 1.7 m off, it hides all but the back 10 cm of the floor behind it); 1, 12 cm
+# high (the square room's: a camera 0.35 m up sees over it to the back of a 0.6 m niche only
+# from within about 0.8 m of it)
+KERB_SIZES = {0: (0.03, 0.04), 1: (0.03, 0.06)}
+KERB_HALF = KERB_SIZES[0]
 
 
-def kerb_parts(half_width: float) -> list[Part]:
+def kerb_parts(half_width: float, style: int = 0) -> list[Part]:
     """A low kerb across a niche's mouth (local +x into the room), ``half_width`` along it."""
-    hd, hh = KERB_HALF
+    if style not in KERB_SIZES:
+        raise ValueError(f"kerb style must be one of {sorted(KERB_SIZES)}, got {style!r}")
+    hd, hh = KERB_SIZES[style]
     return [_box(hd, half_width, hh, 0, 0, hh, (0.78, 0.76, 0.72))]
+
+
+# the plain finish's walls, which the partition's face must match
+PLAIN_WALL = (0.83, 0.82, 0.79)
+SKIRTING = (0.25, 0.25, 0.27)
+
+
+def partition_parts(half_depth: float, half_width: float) -> list[Part]:
+    """A wall from floor to ceiling (local +x into the room), ``half_depth`` × ``half_width``,
+    finished as the plain walls with their skirting board: to the camera and the LiDAR another
+    wall."""
+    return [_box(half_depth, half_width, ROOM_H / 2, 0, 0, ROOM_H / 2, PLAIN_WALL),
+            _box(0.005, half_width, 0.04, half_depth + 0.005, 0, 0.04, SKIRTING,
+                 collide=False)]
 
 
 def item_parts(item: Item) -> list[Part]:
@@ -259,7 +280,9 @@ def item_parts(item: Item) -> list[Part]:
         "wardrobe": lambda it: wardrobe_parts(),
         "poster": lambda it: poster_parts(it.color or "orange"),
         "sign": lambda it: sign_parts(it.color or "orange", it.style),
-        "kerb": lambda it: kerb_parts(NICHE_HALF_W),
+        "kerb": lambda it: kerb_parts(NICHE_HALF_W, it.style),
+        # the square room's: it fills the room north of the square (layout.SQUARE)
+        "partition": lambda it: partition_parts((ROOM_L - SQUARE) / 2, ROOM_W / 2),
     }
     if item.kind not in builders:
         raise ValueError(f"item {item.name!r}: kind must be one of {sorted(builders)}, "
@@ -271,14 +294,14 @@ def _f(*v: float) -> str:
     return " ".join(f"{x:.5g}" for x in v)
 
 
-FINISHES = ("office", "plain")
+FINISHES = ("office", "plain", "square")
 
 
 def _wall_textures(asset: ET.Element, finish: str) -> None:
-    if finish == "plain":
+    if finish in ("plain", "square"):
         # one flat tint everywhere, no speckle: a random texture differs between twin poses
         for name in ("west", "north", "east", "south"):
-            ET.SubElement(asset, "material", name=f"wall_{name}", rgba="0.83 0.82 0.79 1",
+            ET.SubElement(asset, "material", name=f"wall_{name}", rgba=f"{_f(*PLAIN_WALL)} 1",
                           specular="0", shininess="0")
         ET.SubElement(asset, "material", name="floor", rgba="0.39 0.4 0.44 1", specular="0",
                       shininess="0")
@@ -310,7 +333,7 @@ def _walls(world: ET.Element) -> None:
                       zaxis=zaxis, size=_f(*size, 0.25), material=f"wall_{name}",
                       contype="0", conaffinity="1", group="0")
     # Dark skirting board along every wall (decor, inside the wall half-space).
-    skirt = (0.25, 0.25, 0.27)
+    skirt = SKIRTING
     for pos, size in [((0.005, ROOM_L / 2, 0.04), (0.005, ROOM_L / 2, 0.04)),
                       ((ROOM_W - 0.005, ROOM_L / 2, 0.04), (0.005, ROOM_L / 2, 0.04)),
                       ((ROOM_W / 2, 0.005, 0.04), (ROOM_W / 2, 0.005, 0.04)),
@@ -327,13 +350,21 @@ def _walls(world: ET.Element) -> None:
 
 
 def _lights(world: ET.Element, finish: str) -> None:
-    # the two ceiling spots are each other's twins (180° about the centre) in either finish
-    for i, (x, y) in enumerate([(1.6, 1.6), (3.1, 4.7)]):
+    # the two ceiling spots are each other's twins (180° about the centre) in "office" and
+    # "plain"; "square" has four, each half as bright, turned 90° apart about the square's
+    # centre
+    spots, diffuse = [(1.6, 1.6), (3.1, 4.7)], "0.32 0.32 0.3"
+    if finish == "square":
+        cx, cy = SQUARE_CENTRE
+        d = SQUARE / 2 - 1.6  # as far from the centre along each axis as the room's spots
+        spots, diffuse = [(cx + d, cy + d), (cx - d, cy + d), (cx - d, cy - d),
+                          (cx + d, cy - d)], "0.16 0.16 0.15"
+    for i, (x, y) in enumerate(spots):
         ET.SubElement(world, "light", name=f"ceiling_{i}", type="spot", pos=_f(x, y, ROOM_H - 0.05),
                       dir="0 0 -1", cutoff="75", exponent="1", castshadow="false",
-                      diffuse="0.32 0.32 0.3", specular="0 0 0", attenuation="1 0.05 0")
-    # slanted daylight lights twin faces unlike; "plain" lets it fall straight down
-    sky = "0 0 -1" if finish == "plain" else "0.25 0.15 -1"
+                      diffuse=diffuse, specular="0 0 0", attenuation="1 0.05 0")
+    # slanted daylight lights twin faces unlike; "plain" and "square" let it fall straight down
+    sky = "0.25 0.15 -1" if finish == "office" else "0 0 -1"
     ET.SubElement(world, "light", name="sky", type="directional", pos=_f(2.35, 3.15, 5),
                   dir=sky, castshadow="false", diffuse="0.25 0.25 0.25",
                   specular="0 0 0")
