@@ -159,7 +159,7 @@ SERVICE_SECTIONS: dict[str, tuple[str, ...]] = {
     "selector": ("efe", "sampling", "planning", "range"),
     # sampling: its decision's size is the world model's admission budget (issue 23)
     "worldmodel": ("world_model", "efe", "sampling"),
-    "bound": ("world_model",),
+    "bound": ("world_model", "efe"),  # efe: the render bound's epistemic value
     "policy": ("policy", "efe", "sampling"),  # CEM scores its samples with the EFE
     "stack": tuple(SECTIONS),  # eval nav and the demo launch every service
 }
@@ -306,6 +306,9 @@ METHODS: dict[str, dict] = {
     "oracle": {"world_model": {"bound": "oracle"}},
     "render": {"world_model": {"bound": "render"}},
     "render-extrinsic": _with({"world_model": {"bound": "render"}}, _EXTRINSIC),
+    # the default's epistemic value, the slow level's KL, on the same rendered frames (issue
+    # 21: the formula apart from the imagination)
+    "render-higher-kl": _with({"world_model": {"bound": "render"}}, _HIGHER_KL),
     "render-bump": {"world_model": {"bound": "render", "true_bump": True}},
     "render-extrinsic-bump": _with({"world_model": {"bound": "render", "true_bump": True}},
                                    _EXTRINSIC),

@@ -185,6 +185,38 @@ def test_render_bump_is_the_expected_surprise_of_the_true_bumper_state():
     bound.close()
 
 
+def test_render_higher_kl_is_the_slow_levels_kl_while_filtering_the_rendered_frames():
+    """render-higher-kl: the same frames and filter as render, the epistemic value the slow
+    level's KL[q^h ‖ p^h] of every step (the default method's value, apart from imagining)."""
+    import torch
+
+    from aifnav.models.worldmodel.belief import kl_categorical
+
+    engine = tiny_engine()
+    goal_f = engine.feature(_goal(GOAL).image.to_array())
+    cand = np.stack([TOWARD, AWAY])
+    d = Decision(cand, np.zeros((0, 2)), pose=FREE, belief=engine.initial(), goal_feature=goal_f,
+                 seed=3)
+    higher = build_bound("render", engine, epistemic="higher-kl").score(d)
+    lower = build_bound("render", engine).score(d)
+    with Room() as room:
+        frames = np.stack([rollout(room, FREE, c, engine.hw).frames for c in cand])
+    gen = torch.Generator().manual_seed(3)
+    b, kls = engine.initial().repeat(2), []
+    images = torch.from_numpy(frames).float().div(255).movedim(-1, -3)
+    with torch.no_grad():
+        for k in range(cand.shape[1]):
+            b, st = engine.model.observe(b, torch.from_numpy(cand[:, k]), images[:, k], gen)
+            kls.append(kl_categorical(st["post_h"], st["prior_h"]))
+    assert np.allclose(higher.epistemic, torch.stack(kls, 1).numpy(), atol=1e-5)
+    assert np.allclose(higher.extrinsic, lower.extrinsic)
+    assert not np.allclose(higher.epistemic, lower.epistemic)
+    assert resolve("render-higher-kl").efe.epistemic == "higher-kl"
+    with pytest.raises(ValueError, match="epistemic must be one of"):
+        rendered_terms(engine.model, engine.feature_net, d.belief, cand, frames, goal_f, 0,
+                       "place")
+
+
 def test_bounds_refuse_without_the_goal_truth(bridged):
     a, b, _, start = bridged
     start("oracle")

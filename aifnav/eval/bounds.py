@@ -175,15 +175,17 @@ class RenderBound:
 
     def __init__(self, engine, bump: bool = False,
                  bump_preference: float = WorldModelConfig().bump_preference,
-                 contact: str | None = None) -> None:
+                 contact: str | None = None, epistemic: str = "lower-kl") -> None:
         """``engine``: the world model and f (``models.worldmodel.engine.Engine``); ``bump``:
         answer the bump modality's term on the true bumper state too; ``contact``: the
-        bridge's contact model."""
+        bridge's contact model; ``epistemic``: the method's epistemic value
+        (``rendered_terms``)."""
         if engine.stride != 1:
             raise ValueError(f"the render bound filters every rendered frame: it needs a world "
                              f"model of step_stride 1, got {engine.stride}")
         self.engine = engine
         self.bump, self.bump_preference = bump, bump_preference
+        self.epistemic = epistemic
         self.rooms = Rooms(contact=contact)
 
     def score(self, d: Decision) -> Terms:
@@ -195,7 +197,8 @@ class RenderBound:
         frames = np.stack([r.frames for r in paths])
         with torch.inference_mode():
             epi, ext = rendered_terms(self.engine.model, self.engine.feature_net, d.belief, acts,
-                                      frames, d.goal_feature, 0 if d.seed is None else d.seed)
+                                      frames, d.goal_feature, 0 if d.seed is None else d.seed,
+                                      self.epistemic)
         bump = None
         if self.bump:
             pressed = np.stack([r.blocked for r in paths])[:, p:].astype(np.float64)
@@ -293,7 +296,8 @@ BOUNDS = {"random": RandomBound, "oracle": OracleBound, "render": RenderBound,
 
 
 def build_bound(kind: str, engine=None, seed: int = 0, bump: bool = False,
-                contact: str | None = None, belief_res: float = 0.1, belief_headings: int = 24):
+                contact: str | None = None, belief_res: float = 0.1, belief_headings: int = 24,
+                epistemic: str = "lower-kl"):
     if kind not in BOUNDS:
         raise ValueError(f"kind must be one of {tuple(BOUNDS)}, got {kind!r}")
     if bump and kind != "render":
@@ -301,7 +305,7 @@ def build_bound(kind: str, engine=None, seed: int = 0, bump: bool = False,
     if kind == "render":
         if engine is None:
             raise ValueError("kind 'render' needs a world model engine")
-        return RenderBound(engine, bump, contact=contact)
+        return RenderBound(engine, bump, contact=contact, epistemic=epistemic)
     if kind == "belief":
         return BeliefBound(belief_res, belief_headings, seed=seed)
     return RandomBound(seed) if kind == "random" else OracleBound(contact=contact)

@@ -11,6 +11,8 @@ import numpy as np
 import torch
 
 from aifnav.data.dataset import resize
+from aifnav.models.worldmodel.belief import kl_categorical
+from aifnav.models.worldmodel.imagine import check_epistemic
 from aifnav.models.worldmodel.stride import chunk_actions, stride_of
 from aifnav.sim.robot import Pose
 
@@ -59,12 +61,15 @@ def to_tensor(frames: np.ndarray) -> torch.Tensor:
 
 @torch.no_grad()
 def rendered_terms(model, feature, belief, actions: np.ndarray, frames: np.ndarray,
-                   goal_f: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+                   goal_f: torch.Tensor, seed: int, epistemic: str = "lower-kl"
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """The EFE terms on rendered frames, per step: epistemic KL[q(s^l | d^l, o) ‖ p(s^l | d^l)]
-    while the model filters ``frames`` (C, T, h, w, 3) with ``actions`` (C, T, 2) from
-    ``belief``, and extrinsic MSE(f(o_τ), f(o_g)). → epistemic (C, T // k) per model step and
-    extrinsic (C, T) per control step: a strided model (k > 1) filters every k-th rendered frame
-    with the chunk means of the actions."""
+    (``epistemic`` "lower-kl", the paper's) or the slow level's KL[q^h ‖ p^h] ("higher-kl", as
+    ``imagine`` computes it open loop) while the model filters ``frames`` (C, T, h, w, 3) with
+    ``actions`` (C, T, 2) from ``belief``, and extrinsic MSE(f(o_τ), f(o_g)). → epistemic
+    (C, T // k) per model step and extrinsic (C, T) per control step: a strided model (k > 1)
+    filters every k-th rendered frame with the chunk means of the actions."""
+    check_epistemic(model, epistemic)
     device = goal_f.device
     c, t = np.asarray(actions).shape[:2]
     images = to_tensor(frames).to(device)  # (C, T, 3, H, W)
@@ -77,5 +82,8 @@ def rendered_terms(model, feature, belief, actions: np.ndarray, frames: np.ndarr
     kls = []
     for k in range(t // stride):
         b, st = model.observe(b, acts[:, k], images[:, (k + 1) * stride - 1], gen)
-        kls.append(st["kl_l"])
+        # q^h of step k conditions on the frame of step k − 1: the slow level's KL says what
+        # the frames seen so far tell about the place beyond its own prior
+        kls.append(st["kl_l"] if epistemic == "lower-kl"
+                   else kl_categorical(st["post_h"], st["prior_h"]))
     return torch.stack(kls, 1), ext

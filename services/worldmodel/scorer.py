@@ -246,7 +246,7 @@ def run(args: argparse.Namespace) -> int:
                              method.checkpoint_dir(args.models, wm.feature), args.device,
                              args.threads)
     bound = build_bound(wm.bound, engine, args.seed, wm.true_bump, args.contact,
-                        wm.belief_res, wm.belief_headings)
+                        wm.belief_res, wm.belief_headings, cfg.efe.epistemic)
     stop = transport.StopFlag().install()
     with transport.open_session(transport.config_from_args(args)) as session:
         service = BoundService(session, bound, args.robot, engine, cfg.label()).start()

@@ -52,6 +52,15 @@ from aifnav.models.worldmodel.chain import ChainFn, plain_chain
 EPISTEMIC = ("lower-kl", "higher-kl")
 
 
+def check_epistemic(model, epistemic: str) -> None:
+    """Raise unless ``model`` can compute the epistemic value ``epistemic``."""
+    if epistemic not in EPISTEMIC:
+        raise ValueError(f"epistemic must be one of {EPISTEMIC}, got {epistemic!r}")
+    if epistemic == "higher-kl" and not hasattr(model, "f_h"):
+        raise ValueError(f"epistemic 'higher-kl' is the slow level's KL: world model "
+                         f"{model.cfg.kind!r} has one level (use mtrssm)")
+
+
 class EFENoise(NamedTuple):
     """Uniform noise of one EFE call; see the module docstring for the indexing."""
 
@@ -154,11 +163,7 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
     the chain's ô up to float rounding, and only n rows at len(keep) steps). ``epistemic``: one
     of :data:`EPISTEMIC` (the module docstring).
     """
-    if epistemic not in EPISTEMIC:
-        raise ValueError(f"epistemic must be one of {EPISTEMIC}, got {epistemic!r}")
-    if epistemic == "higher-kl" and not hasattr(model, "f_h"):
-        raise ValueError(f"epistemic 'higher-kl' is the slow level's KL: world model "
-                         f"{model.cfg.kind!r} has one level (use mtrssm)")
+    check_epistemic(model, epistemic)
     if not jobs:
         return []
     for job in jobs:
