@@ -268,8 +268,7 @@ def fleet(n: int, args, cfg: method.MethodConfig, models: Path, bar: tqdm) -> di
     sent = {rep.plan.plan_id: rep for rep in made}
     late_at = []
     for robot in ids:
-        for lr in late_runs(runs_of(ids[robot]), bump_ends(ids[robot], bumps[robot]),
-                            since[robot]):
+        for lr in late_runs(runs_of(ids[robot]), since[robot]):
             rep = sent.get(lr["next"])
             late_at.append({"robot": robot, **lr, "window_steps": len(ids[robot]),
                             "decision_ms": None if rep is None else {

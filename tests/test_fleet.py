@@ -278,12 +278,18 @@ def test_late_runs_say_where_each_late_plan_came_and_which_plan_ended_the_wait()
 
     ids = ["a"] * 32 + [""] + ["b"] * 32 + [""] * 2 + ["c"] * 32 + [""]
     runs, ends = runs_of(ids), bump_ends(ids, [False] * len(ids))
-    late = late_runs(runs, ends)
+    late = late_runs(runs)
     assert late == [{"step": 32, "idle_steps": 1, "after": "a", "next": "b"},
                     {"step": 65, "idle_steps": 2, "after": "b", "next": "c"},
                     {"step": 99, "idle_steps": 1, "after": "c", "next": ""}]  # not come yet
     assert len(late) == plan_arrivals(runs, ends)["late"]
-    assert [r["step"] for r in late_runs(runs, ends, since=40)] == [65, 99]
+    assert [r["step"] for r in late_runs(runs, since=40)] == [65, 99]
+    # a whole plan whose last step touched something: the wait after it is late all the same,
+    # as plan_arrivals counts it (a fleet run counted 1 late plan and placed none)
+    bumps = [False] * 31 + [True] + [False] * (len(ids) - 32)
+    ends = bump_ends(ids, bumps)
+    assert ends == {0} and plan_arrivals(runs, ends)["late"] == 3
+    assert [r["step"] for r in late_runs(runs)] == [32, 65, 99]
 
 
 def test_random_models_write_the_outcome_model_only_where_the_method_reads_one(tmp_path):

@@ -32,17 +32,17 @@ def _begins(runs: list[tuple[str, int]]) -> list[int]:
     return out
 
 
-def late_runs(runs: list[tuple[str, int]], bumped: set[int] = frozenset(),
-              since: int = 0) -> list[dict]:
+def late_runs(runs: list[tuple[str, int]], since: int = 0) -> list[dict]:
     """Where each plan :func:`plan_arrivals` counts ``late`` came: the step its idle run began,
     the idle steps, the plan it followed and the one that ended the wait ('' when the run is the
-    last: its plan had not come)."""
+    last: its plan had not come). As there, a whole plan makes the wait after it late even when
+    its last step touched something."""
     out = []
     begins = _begins(runs)
     start = next((i for i, (pid, _) in enumerate(runs) if pid), len(runs))
     for i in range(start + 1, len(runs)):
         pid, n = runs[i]
-        if begins[i] < since or pid or not complete(runs[i - 1]) or i - 1 in bumped:
+        if begins[i] < since or pid or not complete(runs[i - 1]):
             continue
         out.append({"step": begins[i], "idle_steps": n, "after": runs[i - 1][0],
                     "next": runs[i + 1][0] if i + 1 < len(runs) else ""})
