@@ -16,7 +16,7 @@ import pytest
 from aifnav.eval import belief as bl
 from aifnav.sim import patterns as pt
 from aifnav.sim.geodesic import GoalDistance
-from aifnav.sim.layout import SQUARE, SQUARE_CENTRE, SQUARE_SIGN_X, items_for, turn
+from aifnav.sim.layout import SQUARE, SQUARE_CENTRE, SQUARE_SIGN_X, items_for, turn, turn_pose
 from aifnav.sim.room import Room
 from tests import views_util
 from tests.views_util import view_distances
@@ -27,14 +27,7 @@ APART = 2.0  # ‖Δ‖² over which a view names its place
 
 
 def twins(p, k=(1, 2, 3)):
-    cx, cy = SQUARE_CENTRE
-    out = []
-    for n in k:
-        x, y, yaw = p
-        for _ in range(n):
-            x, y, yaw = cx - (y - cy), cy + (x - cx), yaw + math.pi / 2
-        out.append((x, y, yaw))
-    return out
+    return [turn_pose(p, n) for n in k]
 
 
 @pytest.fixture(scope="module")

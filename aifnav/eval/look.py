@@ -36,7 +36,7 @@ from aifnav.models.worldmodel.engine import Engine
 from aifnav.models.worldmodel.imagine import EPISTEMIC
 from aifnav.paths import MODELS
 from aifnav.sim import patterns as pt
-from aifnav.sim.layout import SQUARE_CENTRE, SQUARE_SIGN_X, Item, turn
+from aifnav.sim.layout import SQUARE_CENTRE, SQUARE_SIGN_X, turn_pose
 from aifnav.sim.room import Room
 
 DT = 0.2  # s a step (5 Hz)
@@ -67,13 +67,13 @@ def drive_to(start, target, t_f: int) -> np.ndarray:
 
 def candidates(start, t_f: int) -> dict[str, np.ndarray]:
     cx, cy = SQUARE_CENTRE
-    looks = [turn(Item("sign", "look", SQUARE_SIGN_X, LOOK_Y, -math.pi / 2), k) for k in range(4)]
-    look = min(looks, key=lambda it: math.hypot(it.x - start[0], it.y - start[1]))
+    looks = [turn_pose((SQUARE_SIGN_X, LOOK_Y, -math.pi / 2), k) for k in range(4)]
+    look = min(looks, key=lambda p: math.hypot(p[0] - start[0], p[1] - start[1]))
     # the corner of the square nearest the start, 1.1 m from the centre along the diagonal
     sx, sy = math.copysign(1, start[0] - cx) or 1.0, math.copysign(1, start[1] - cy) or 1.0
     corner = (cx + 0.78 * sx, cy + 0.78 * sy, math.atan2(sy, sx))
     spin = np.tile([[0.0, 2 * math.pi / (t_f * DT)]], (t_f, 1)).astype(np.float32)
-    return {"look": drive_to(start, (look.x, look.y, look.yaw), t_f), "turn": spin,
+    return {"look": drive_to(start, look, t_f), "turn": spin,
             "wander": drive_to(start, corner, t_f)}
 
 
@@ -134,9 +134,8 @@ def goal_twin_distances(room, engine) -> dict[int, list[float]]:
     for gid in pt.GOAL_PATTERNS_SQUARE:
         g = pt.pattern(gid)
         fg = engine.feature(room.render(g.pose))
-        twins = [turn(Item("sign", "goal", g.x, g.y, g.yaw), k) for k in (1, 2, 3)]
         out[gid] = [float(engine.feature_net.distance(engine.feature(room.render(
-            (t.x, t.y, t.yaw))), fg.view(1, -1)).squeeze()) for t in twins]
+            turn_pose(g.pose, k))), fg.view(1, -1)).squeeze()) for k in (1, 2, 3)]
     return out
 
 

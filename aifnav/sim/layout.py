@@ -258,14 +258,20 @@ SQUARE_GOAL_X = SQUARE_SIGN_X + 2 * (NICHE_HALF_W + WARDROBE_HALF_W)  # a goal n
 TALL_KERB = 1  # the kerb style of the square's niches (scene.KERB_SIZES)
 
 
-def turn(item: Item, k: int) -> Item:
-    """``item`` turned by ``k`` quarter turns counter-clockwise about the square's centre."""
+def turn_pose(pose: tuple[float, float, float], k: int) -> tuple[float, float, float]:
+    """``pose`` (x, y, yaw) turned by ``k`` quarter turns counter-clockwise about the square's
+    centre, yaw in (−π, π]."""
     cx, cy = SQUARE_CENTRE
-    x, y, yaw = item.x, item.y, item.yaw
+    x, y, yaw = pose
     for _ in range(k % 4):
         x, y, yaw = cx - (y - cy), cy + (x - cx), yaw + math.pi / 2
-    return replace(item, name=f"{item.name}_{k % 4}", x=x, y=y,
-                   yaw=math.atan2(math.sin(yaw), math.cos(yaw)))
+    return x, y, math.atan2(math.sin(yaw), math.cos(yaw))
+
+
+def turn(item: Item, k: int) -> Item:
+    """``item`` turned by ``k`` quarter turns counter-clockwise about the square's centre."""
+    x, y, yaw = turn_pose((item.x, item.y, item.yaw), k)
+    return replace(item, name=f"{item.name}_{k % 4}", x=x, y=y, yaw=yaw)
 
 
 def aliased_square_items() -> list[Item]:
