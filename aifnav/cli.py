@@ -39,6 +39,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("serve", "selector"): ("services.selector.service", "EFE action selection loop"),
     ("train", "worldmodel"): ("aifnav.train.worldmodel", "train MTRSSM / RSSM variants"),
     ("train", "feature"): ("aifnav.train.feature", "train the feature encoder f"),
+    ("train", "driven"): ("aifnav.train.driven",
+                          "give f a head that measures the way driven between two views"),
     ("train", "outcome"): ("aifnav.train.outcome", "train the outcome model (f and bump ahead)"),
     ("train", "policy"): ("aifnav.train.policy", "train the diffusion policy or GSP"),
     ("eval", "imagine"): ("aifnav.eval.imagine", "Table I: imagination SSIM/PSNR per model"),

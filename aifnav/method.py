@@ -289,6 +289,10 @@ METHODS: dict[str, dict] = {
     "outcome-own-mix-strict": _with(_OUTCOME, _HIGHER_KL, {"efe": {"bump_preference": 1e-4},
                                                             "world_model": {
                                                                 "outcome": "outcome-own-mix"}}),
+    # the default with f's driven-distance head (issues 20, 22): the goal preference measures
+    # the way the robot drove between two views, around the furniture (aifnav train driven)
+    "outcome-higher-kl-driven": _with(_OUTCOME, _HIGHER_KL,
+                                      {"world_model": {"feature": "feature-driven"}}),
     # the TurtleBot 4's LiDAR as a second sense (issue 22): the clearance term beside the
     # camera's; the paper's camera-only method stays "paper"
     "outcome-range": _with(_OUTCOME, {"range": {"enabled": True}}),

@@ -188,8 +188,11 @@ class FeatureConfig(_Strict):
     heading_m_per_rad: float = Field(default=0.5, ge=0.0)
     # how two features are compared (``FeatureEncoder.distance``): "mse", the paper's
     # MSE(f(a), f(b)); "l2", the Euclidean norm ‖f(a) − f(b)‖, a true metric, which the
-    # "reach" objective needs (its triangle inequality is what stitches trajectories together)
-    distance: Literal["mse", "l2"] = "mse"
+    # "reach" objective needs (its triangle inequality is what stitches trajectories together);
+    # "head", a learned distance of the two features (``aifnav train driven``, beyond the paper):
+    # the way the robot drove between two views, around the furniture, not the straight line
+    distance: Literal["mse", "l2", "head"] = "mse"
+    head_hidden: int = Field(default=256, ge=1)  # the "head" distance's MLP width
 
 
 class FeatureTrainConfig(_Strict):
@@ -220,6 +223,26 @@ class FeatureTrainConfig(_Strict):
     reach_m_per_step: float = Field(default=0.06, gt=0)  # 0.3 m/s × 0.2 s: top speed
     reach_cap_m: float = Field(default=10.0, gt=0)
     reach_weight: float = Field(default=100.0, gt=0)  # price of a violated path bound
+
+
+class DrivenTrainConfig(_Strict):
+    """The "head" distance of f (``aifnav train driven``): an MLP on two frozen features fit to
+    the distance the robot drove between the two frames (``data/driven.py``), pairs of one
+    episode: ``near_share`` of them at most ``max_gap`` steps apart (f's own pairs), the rest
+    anywhere in the episode (the way across the room, where the straight line and the path part).
+    Huber loss in metres; every feature is computed once (f is frozen), so an update is cheap."""
+
+    batch_size: int = Field(default=512, ge=2)
+    updates: int = Field(default=3000, ge=1)
+    lr: float = Field(default=1e-3, gt=0)
+    max_gap: int = Field(default=400, ge=1)
+    near_share: float = Field(default=0.5, ge=0.0, le=1.0)
+    huber_m: float = Field(default=0.5, gt=0)
+    link_m: float = Field(default=0.25, gt=0, le=0.34)  # below the robot's diameter
+    held_out: int = Field(default=1, ge=0)
+    eval_pairs: int = Field(default=4000, ge=10)
+    ckpt_every: int = Field(default=500, ge=1)
+    seed: int = 0
 
 
 class OutcomeConfig(_Strict):

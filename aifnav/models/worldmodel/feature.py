@@ -40,6 +40,10 @@ class FeatureEncoder(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(c_in * h * w, cfg.hidden), nn.SiLU(),
                                  nn.Linear(cfg.hidden, cfg.hidden), nn.SiLU(),
                                  nn.Linear(cfg.hidden, cfg.out_dim))
+        if cfg.distance == "head":
+            d, k = cfg.out_dim, cfg.head_hidden
+            self.head = nn.Sequential(nn.Linear(3 * d, k), nn.SiLU(), nn.Linear(k, k), nn.SiLU(),
+                                      nn.Linear(k, 1), nn.Softplus())
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] → (B, D)."""
@@ -47,7 +51,11 @@ class FeatureEncoder(nn.Module):
 
     def distance(self, fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
         """The extrinsic term's distance of two features (…, D) × (…, D) → (…,), as configured
-        (``FeatureConfig.distance``): the paper's MSE, or the Euclidean norm."""
+        (``FeatureConfig.distance``): the paper's MSE, the Euclidean norm, or the learned head
+        (metres driven from a to b; ``aifnav.train.driven``)."""
+        if self.cfg.distance == "head":
+            fa, fb = torch.broadcast_tensors(fa, fb)
+            return self.head(torch.cat([fa, fb, (fa - fb).abs()], -1)).squeeze(-1)
         if self.cfg.distance == "l2":
             return (fa - fb).pow(2).sum(-1).clamp_min(1e-12).sqrt()
         return feature_mse(fa, fb)
