@@ -293,6 +293,9 @@ METHODS: dict[str, dict] = {
     # the way the robot drove between two views, around the furniture (aifnav train driven)
     "outcome-higher-kl-driven": _with(_OUTCOME, _HIGHER_KL,
                                       {"world_model": {"feature": "feature-driven"}}),
+    # ... on the outcome model of the robot's own data (issue 20: nothing a simulator gives)
+    "outcome-own-driven": _with(_OUTCOME, _HIGHER_KL, {"world_model": {
+        "outcome": "outcome-own2", "feature": "feature-driven"}}),
     # the TurtleBot 4's LiDAR as a second sense (issue 22): the clearance term beside the
     # camera's; the paper's camera-only method stays "paper"
     "outcome-range": _with(_OUTCOME, {"range": {"enabled": True}}),
@@ -301,6 +304,11 @@ METHODS: dict[str, dict] = {
     "outcome-range-turns": _with(_OUTCOME, _HIGHER_KL, {
         "range": {"enabled": True},
         "sampling": {"turns": (-135.0, -90.0, 90.0, 135.0, 180.0)}}),
+    # ... with f's driven-distance head
+    "outcome-range-turns-driven": _with(_OUTCOME, _HIGHER_KL, {
+        "range": {"enabled": True},
+        "sampling": {"turns": (-135.0, -90.0, 90.0, 135.0, 180.0)},
+        "world_model": {"feature": "feature-driven"}}),
     # the paper's ablations (Table III) of the stack with the outcome model
     "outcome-rssm": _with(_OUTCOME, {"world_model": {"kind": "rssm"}}),
     "outcome-gsp": _with(_OUTCOME, {"policy": {"kind": "gsp"}}),
@@ -323,12 +331,13 @@ METHODS: dict[str, dict] = {
 }
 
 # what the demo, eval nav and the systemd units run when none is named: the outcome model with
-# the epistemic value on latents. On the honest twin (36 trials a set, results/nav/honest) it
-# reached 83.3 / 80.6 % in main / main-b, the paper's lower-level KL ("outcome") 88.9 / 77.8 and
-# only extrinsic 75.0 / 91.7: a tie over both sets. Its decision costs a quarter of "outcome"'s
-# (results/decision), which a fleet, a loaded host and recovery after a fault need (issues 23,
+# the epistemic value on latents, its extrinsic term read through f's driven-distance head. On
+# the honest twin (36 trials a set, results/nav/driven) it reached 94.4 / 97.2 / 94.4 % in main
+# (seeds 0, 1) and main-b, where the same without the head ("outcome-higher-kl") reached 83.3 /
+# 80.6 / 80.6. Its decision costs a quarter of the paper's lower-level KL's ("outcome";
+# results/decision), which a fleet, a loaded host and recovery after a fault need (issues 23,
 # 24); it keeps the epistemic term that issue 21 is to make pay
-DEFAULT_METHOD = "outcome-higher-kl"
+DEFAULT_METHOD = "outcome-higher-kl-driven"
 DEFAULT_PRESET = "cpu"
 
 

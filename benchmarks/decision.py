@@ -72,15 +72,20 @@ class Variant(NamedTuple):
     bf16: bool = False  # the engine's chain in bfloat16 (Engine(bf16=True), an option)
     epistemic: str | None = "lower-kl"  # Engine(epistemic=...): the rollout's value, or none
     mode: str = "full"  # efe.combine's mode
+    head: bool = False  # f's distance a learned head (FeatureConfig.distance "head")
 
 
 def default_variant() -> Variant:
     """The default method (``method.DEFAULT_METHOD``) as the world-model service runs it
     (``services/worldmodel/service.py:load_engine``)."""
+    from aifnav.models.checkpoint import read_meta
+    from aifnav.paths import model_dir
+
     cfg = method.resolve()
+    feature = read_meta(model_dir(cfg.world_model.feature))["model"]
     return Variant(True, True, True, stride=1, outcome=cfg.world_model.outcome is not None,
                    bf16=cfg.world_model.bf16, epistemic=method.rollout_epistemic(cfg),
-                   mode=cfg.efe.mode)
+                   mode=cfg.efe.mode, head=feature.get("distance") == "head")
 
 
 VARIANTS = {

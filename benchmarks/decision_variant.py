@@ -50,10 +50,12 @@ def matmul_rate(device: torch.device, n: int = 1024, seconds: float = 0.3) -> fl
     return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
 
 
-def build(preset: str, device: torch.device, stride: int = 1):
+def build(preset: str, device: torch.device, stride: int = 1, head: bool = False):
     wm = build_world_model(world_model_config("mtrssm", preset, step_stride=stride))
     wm = wm.to(device).eval()
     fcfg = presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, preset)
+    if head:
+        fcfg = fcfg.model_copy(update={"distance": "head"})
     feature = FeatureEncoder(fcfg).to(device).eval()
     policy = POLICIES["diffusion"](model_config("diffusion", preset)).to(device).eval()
     return wm, feature, policy
@@ -81,7 +83,7 @@ def setup(name: str, v, preset: str, device: torch.device) -> Setup:
     """A variant's models (``v``: its ``decision.Variant``), the same random weights in every
     variant of that stride."""
     torch.manual_seed(0)
-    wm, feature, policy = build(preset, device, v.stride)
+    wm, feature, policy = build(preset, device, v.stride, v.head)
     engine = None
     if v.engine:
         outcome = (OutcomeModel(OutcomeConfig(feature_dim=feature.cfg.out_dim)).to(device)

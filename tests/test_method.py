@@ -43,8 +43,9 @@ def test_every_method_resolves_at_the_cpu_preset_and_names_itself():
         assert cfg.name == name and cfg.preset == "cpu"
         assert (cfg.sampling.M, cfg.sampling.N) == (2, 2)
     assert resolve("paper", "paper").sampling.M == 5  # the paper's 5 × 5, one flag away
-    assert resolve().name == method.DEFAULT_METHOD == "outcome-higher-kl"
+    assert resolve().name == method.DEFAULT_METHOD == "outcome-higher-kl-driven"
     assert resolve().world_model.outcome == "outcome"
+    assert resolve().world_model.feature == "feature-driven"  # f with its driven head
     paper = resolve("paper")
     assert paper.efe.mode == "full" and paper.world_model.outcome is None
     assert paper.policy.kind == "diffusion" and paper.world_model.kind == "mtrssm"
