@@ -39,14 +39,15 @@ from aifnav.paths import MODELS
 def models(preset: str, device: torch.device, save: Path | None = None):
     """``save``: a preset of random weights is written there as fleet.py writes its own (its
     ``--models``), and read back."""
-    if save is not None and preset != "cpu":
-        from fleet import random_models  # beside this file
+    from fleet import folders, random_models  # beside this file
 
+    if save is not None and preset != "cpu":
         random_models(preset, save)
     root = MODELS if preset == "cpu" else save
     if root is not None:
+        feature = folders(method.resolve(method.DEFAULT_METHOD, preset))["feature"]
         return (load_world_model(root / "mtrssm", str(device)),
-                load_feature(root / "feature", str(device)),
+                load_feature(root / feature, str(device)),
                 load_policy(root / "diffusion", str(device)))
     fcfg = presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, preset)
     return (build_world_model(world_model_config("mtrssm", preset)).to(device).eval(),

@@ -94,8 +94,11 @@ def random_models(preset: str, out: Path, cfg: method.MethodConfig | None = None
         raise SystemExit(f"method {cfg.name} names checkpoint folders outside --models "
                          f"({absolute}): random weights are written only under {out}")
     torch.manual_seed(0)
-    feature = FeatureEncoder(presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS,
-                                                  preset))
+    fcfg = presets.apply_preset(FeatureConfig(), presets.FEATURE_PRESETS, preset)
+    real = MODELS / names["feature"] / "config.json"
+    if real.is_file() and checkpoint.read_meta(real.parent)["model"].get("distance") == "head":
+        fcfg = fcfg.model_copy(update={"distance": "head"})  # as the method's f reads distances
+    feature = FeatureEncoder(fcfg)
     models = {"feature": feature}
     for kind in names:
         if kind == "outcome":

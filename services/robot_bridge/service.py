@@ -486,8 +486,9 @@ class Bridge:
             try:
                 handler(transport.payload_bytes(sample))
             except protocol.ProtocolError as exc:
-                self.backend.errors += 1
+                # logged before it is counted: whoever waits on the count finds the reason
                 log.error("dropped malformed %s from the robot: %s", what, exc)
+                self.backend.errors += 1
                 return
             self._follow_kidnap()
         return on_sample
