@@ -30,7 +30,7 @@ from aifnav.data.driven import driven_distance, driven_positions
 from aifnav.data.windows import split_episodes
 from aifnav.models.checkpoint import load_feature, read_meta
 from aifnav.models.worldmodel.config import DrivenTrainConfig, FeatureConfig
-from aifnav.models.worldmodel.feature import FeatureEncoder, spearman
+from aifnav.models.worldmodel.feature import FeatureEncoder, frame_features, spearman
 from aifnav.models.worldmodel.registry import count_parameters
 from aifnav.train.loop import TrainLoop, columns, saved_configs, with_overrides
 
@@ -63,7 +63,7 @@ class Episodes:
         base = 0
         for ds in datasets:
             frames = ds.frames(tuple(feature.cfg.image_hw))
-            feats.append(_features(feature, frames))
+            feats.append(frame_features(feature, frames))
             odom.append(np.asarray(ds.odom))
             gt.append(None if ds.pose_gt is None else np.asarray(ds.pose_gt))
             train, val = split_episodes(ds, tcfg.held_out)
@@ -106,31 +106,31 @@ class Episodes:
         return driven_distance(geo, self.odom[a, 2], self.odom[b, 2], k)
 
 
-@torch.no_grad()
-def _features(feature: FeatureEncoder, frames, batch: int = 512) -> np.ndarray:
-    out = []
-    for k in range(0, len(frames), batch):
-        x = torch.from_numpy(np.array(frames[k:k + batch])).permute(0, 3, 1, 2)
-        out.append(feature(x.float().div_(255.0)).numpy())
-    return np.concatenate(out).astype(np.float32)
+def held_targets(eps: Episodes, a, b, geo, tcfg, k: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """The fixed held-out pairs' targets, once: driven distance over odometry, and (diagnostics
+    only, where the data have it) over ``pose_gt``; None without ground truth."""
+    target = eps.target(a, b, geo, k)
+    if eps.pose_gt is None:
+        return target, None
+    truth = np.empty(len(a))
+    for s, end in eps.spans:
+        m = (a >= s) & (a < end)
+        if m.any():
+            g = driven_positions(eps.pose_gt[s:end], tcfg.link_m)
+            truth[m] = g[a[m] - s, b[m] - s]
+    return target, driven_distance(truth, eps.pose_gt[a, 2], eps.pose_gt[b, 2], k)
 
 
-def evaluate(model: FeatureEncoder, eps: Episodes, a, b, geo, tcfg, k: float) -> dict:
+def evaluate(model: FeatureEncoder, plain: FeatureEncoder, eps: Episodes, a, b,
+             target: np.ndarray, truth: np.ndarray | None) -> dict:
+    """The head's distance (and f's own, ``plain``) on the held-out pairs against their targets."""
     with torch.no_grad():
         head = model.distance(eps.f[a], eps.f[b]).numpy()
-        plain = ((eps.f[a] - eps.f[b]) ** 2).mean(-1).numpy()  # f's own distance (the paper's)
-    target = eps.target(a, b, geo, k)
-    res = {"spearman": spearman(head, target), "f_spearman": spearman(plain, target),
+        own = plain.distance(eps.f[a], eps.f[b]).numpy()
+    res = {"spearman": spearman(head, target), "f_spearman": spearman(own, target),
            "mae_m": float(np.abs(head - target).mean())}
-    if eps.pose_gt is not None:
-        truth = np.empty(len(a))
-        for s, end in eps.spans:
-            m = (a >= s) & (a < end)
-            if m.any():
-                g = driven_positions(eps.pose_gt[s:end], tcfg.link_m)
-                truth[m] = g[a[m] - s, b[m] - s]
-        t = driven_distance(truth, eps.pose_gt[a, 2], eps.pose_gt[b, 2], k)
-        res["spearman_gt"] = spearman(head, t)
+    if truth is not None:
+        res["spearman_gt"] = spearman(head, truth)
     return res
 
 
@@ -161,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
     k = cfg.heading_m_per_rad
     va, vb, vg = eps.pairs(eps.val, tcfg.eval_pairs, tcfg,
                            np.random.default_rng([tcfg.seed, 10**9]))
+    v_target, v_truth = held_targets(eps, va, vb, vg, tcfg, k)
 
     torch.manual_seed(tcfg.seed)
     opt = torch.optim.Adam(model.head.parameters(), lr=tcfg.lr)
@@ -190,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
     def end_round(last: bool) -> None:
         nonlocal res
         if loop.step % tcfg.ckpt_every == 0 or last:
-            res = evaluate(model, eps, va, vb, vg, tcfg, k)
+            res = evaluate(model, plain, eps, va, vb, v_target, v_truth)
             row = loop.rows[-1]
             row["val_spearman"] = f"{res['spearman']:.4f}"
             row["f_spearman"] = f"{res['f_spearman']:.4f}"

@@ -41,13 +41,12 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from aifnav.data.dataset import Dataset
 from aifnav.data.windows import split_episodes
 from aifnav.models.checkpoint import load_feature, load_optimizer, load_state
 from aifnav.models.worldmodel.config import OutcomeConfig, OutcomeTrainConfig
-from aifnav.models.worldmodel.feature import spearman
+from aifnav.models.worldmodel.feature import frame_features, spearman
 from aifnav.models.worldmodel.outcome import OutcomeModel
 from aifnav.models.worldmodel.registry import count_parameters
 from aifnav.paths import model_dir
@@ -93,23 +92,16 @@ class Source:
 
 
 @torch.inference_mode()
-def features_of(feature, frames: np.ndarray, batch: int = 1024) -> np.ndarray:
-    out = []
-    for k in tqdm(range(0, len(frames), batch), desc="f of the frames", leave=False):
-        x = torch.from_numpy(np.array(frames[k:k + batch])).permute(0, 3, 1, 2)
-        out.append(feature(x.float().div_(255.0)).numpy())
-    return np.concatenate(out)
-
-
 def open_sources(paths, feature, hw, held_out: int) -> list[Source]:
     sources = []
     for p in paths:
         ds = Dataset.open(p)
         frames = ds.frames(hw)
         train, held = split_episodes(ds, held_out)
-        sources.append(Source(frames, ds.actions, ds.bumps.astype(np.float32),
-                              features_of(feature, frames), ds.episodes[train],
-                              ds.episodes[held], int(ds.meta.get("candidates", 1))))
+        f = frame_features(feature, frames, 1024, "f of the frames")
+        sources.append(Source(frames, ds.actions, ds.bumps.astype(np.float32), f,
+                              ds.episodes[train], ds.episodes[held],
+                              int(ds.meta.get("candidates", 1))))
     return sources
 
 

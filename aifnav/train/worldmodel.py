@@ -37,6 +37,7 @@ from aifnav.models.worldmodel.config import (
     WorldModelTrainConfig,
     world_model_config,
 )
+from aifnav.models.worldmodel.feature import frame_features
 from aifnav.models.worldmodel.registry import WORLD_MODELS, build_world_model, count_parameters
 from aifnav.train.loop import TrainLoop, columns, saved_configs, with_overrides
 
@@ -96,19 +97,6 @@ def training_actions(ds, source: str):
     return achieved_actions(ds.odom, ds.episodes, ds.actions, ds.meta.get("dt", presets.DT))
 
 
-def frame_features(feature_ckpt, frames, batch: int = 512):
-    """f(o) of every frame (N, D) float32, for the feature head's targets; None without f."""
-    if not feature_ckpt:
-        return None
-    f = load_feature(feature_ckpt)
-    out = []
-    with torch.no_grad():
-        for i in range(0, len(frames), batch):
-            x = torch.from_numpy(np.array(frames[i:i + batch])).permute(0, 3, 1, 2)
-            out.append(f(x.float().div_(255.0)).numpy())
-    return np.concatenate(out).astype(np.float32)
-
-
 def feature_batch(features, spans):
     """(B, T, D) f(o_t) of the spans, or None."""
     if features is None:
@@ -163,7 +151,9 @@ def run(args: argparse.Namespace) -> int:
                          f"(aifnav data stride --k {cfg.step_stride}); {args.data} has stride "
                          f"{data_stride}")
     frames, actions = ds.frames(cfg.image_hw), training_actions(ds, tcfg.action_source)
-    features = frame_features(tcfg.feature_checkpoint, frames) if cfg.feature_head else None
+    # f(o) of every frame, the feature head's targets (none without f)
+    features = (frame_features(load_feature(tcfg.feature_checkpoint), frames)
+                if cfg.feature_head and tcfg.feature_checkpoint else None)
     collision = ds.bumps.astype(np.float32) if cfg.bump_head else None
     train_eps, val_eps = split_episodes(ds, tcfg.held_out)
     windows = WindowView(ds, windowing_for(tcfg.seq_len), train_eps)

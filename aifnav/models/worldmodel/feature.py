@@ -61,6 +61,20 @@ class FeatureEncoder(nn.Module):
         return feature_mse(fa, fb)
 
 
+@torch.no_grad()
+def frame_features(feature: FeatureEncoder, frames, batch: int = 512,
+                   desc: str | None = None) -> np.ndarray:
+    """f of every recorded frame, (N, h, w, 3) uint8 → (N, D) float32, in batches (a trainer's
+    targets or inputs, computed once); ``desc``: a progress bar's label (none: no bar)."""
+    from tqdm import tqdm
+
+    out = []
+    for k in tqdm(range(0, len(frames), batch), desc=desc, leave=False, disable=desc is None):
+        x = torch.from_numpy(np.array(frames[k:k + batch])).permute(0, 3, 1, 2)
+        out.append(feature(x.float().div_(255.0)).numpy())
+    return np.concatenate(out).astype(np.float32)
+
+
 def feature_mse(fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
     """MSE over the feature dimension, (…, D) × (…, D) → (…,): the extrinsic term's distance."""
     return (fa - fb).pow(2).mean(-1)
