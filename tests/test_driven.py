@@ -89,6 +89,10 @@ def test_train_driven_keeps_f_and_fits_a_head_the_loader_reads(tmp_path):
     with torch.no_grad():  # f itself is frozen: the outcome model's f̂ stay f's
         assert torch.equal(f0(x), f1(x))
         assert f1.distance(f1(x[:1]), f1(x[1:])).shape == (2,)
+    again = tmp_path / "f-driven-again"  # the same flags repeat the run exactly
+    assert driven.run(argparse.Namespace(**{**vars(args), "out": str(again)})) == 0
+    w0, w1 = checkpoint.load_state(out, "model")[1], checkpoint.load_state(again, "model")[1]
+    assert all(torch.equal(w0[k], w1[k]) for k in w0)
     with pytest.raises(ValueError, match="already has a head"):
         driven.run(argparse.Namespace(**{**vars(args), "feature": str(out),
                                          "out": str(tmp_path / "again")}))

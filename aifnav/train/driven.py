@@ -150,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
     plain = load_feature(args.feature)
     if plain.cfg.distance == "head":
         raise ValueError(f"--feature {args.feature} already has a head: give the plain f")
+    torch.manual_seed(tcfg.seed)  # the head's initial weights: a run repeats exactly
     model = FeatureEncoder(cfg)
     model.load_state_dict(plain.state_dict(), strict=False)  # f's weights; the head is new
     for name, p in model.named_parameters():
@@ -163,7 +164,6 @@ def run(args: argparse.Namespace) -> int:
                            np.random.default_rng([tcfg.seed, 10**9]))
     v_target, v_truth = held_targets(eps, va, vb, vg, tcfg, k)
 
-    torch.manual_seed(tcfg.seed)
     opt = torch.optim.Adam(model.head.parameters(), lr=tcfg.lr)
     meta = {"kind": "feature", "preset": "cpu", "model": cfg.model_dump(mode="json"),
             "train": tcfg.model_dump(mode="json"), "data": [str(d) for d in args.data],
