@@ -59,6 +59,9 @@ def wants(cmd_topic: str = protocol.ROS_CMD_VEL, image_topic: str = protocol.ROS
         Want("hazards", protocol.ROS_HAZARD, PUB, (ros_msgs.HAZARD_DETECTION_VECTOR,),
              "start the base's bringup (the Create 3 publishes hazard_detection): without it no "
              "bump is counted"),
+        Want("ir", protocol.ROS_IR, PUB, (ros_msgs.IR_INTENSITY_VECTOR,),
+             "optional: the collision monitor then also sees what stands below the LiDAR's "
+             "plane (the Create 3 publishes ir_intensity)", False),
         Want("kidnap", protocol.ROS_KIDNAP, PUB, (ros_msgs.KIDNAP_STATUS,),
              "optional: a lifted robot is then stopped", False),
         Want("battery", protocol.ROS_BATTERY, PUB, (ros_msgs.BATTERY_STATE,),

@@ -26,7 +26,7 @@ from pydantic import (
     model_validator,
 )
 
-from aifnav import presets
+from aifnav import presets, proximity
 
 SCHEMA_VERSION = 1
 DEFAULT_ROBOT = "tb4"
@@ -199,6 +199,7 @@ ROS_IMAGE = "oakd/rgb/preview/image_raw"
 ROS_ODOM = "odom"
 ROS_HAZARD = "hazard_detection"
 ROS_SCAN = "scan"
+ROS_IR = "ir_intensity"  # the Create 3's IR obstacle sensors
 # the Create 3 base's own status topics (issue 25)
 ROS_KIDNAP = "kidnap_status"
 ROS_BATTERY = "battery_state"
@@ -455,6 +456,29 @@ def check_ranges(field: str, ranges: np.ndarray, range_min: float, range_max: fl
     return out
 
 
+class Proximity(BaseModel):
+    """The Create 3's IR obstacle sensors (``/ir_intensity``, ``irobot_create_msgs/
+    IrIntensityVector``): one reading per sensor of :data:`aifnav.proximity.NAMES`, in that
+    order, ``-1`` for a sensor the robot did not report; ``stamp`` when they were read (s).
+    What a reading means and where each sensor sits: :mod:`aifnav.proximity`."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    values: tuple[int, ...]
+    stamp: float = 0.0
+
+    @field_validator("values")
+    @classmethod
+    def _check_values(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        n = len(proximity.NAMES)
+        if len(v) != n:
+            raise ValueError(f"must hold {n} readings ({', '.join(proximity.NAMES)}), got {len(v)}")
+        for i, x in enumerate(v):
+            if not -1 <= x <= proximity.MAX_VALUE:
+                raise ValueError(f"values[{i}] ({proximity.NAMES[i]}) must be in [-1, "
+                                 f"{proximity.MAX_VALUE}] (-1: not reported), got {x}")
+        return v
+
+
 class Battery(BaseModel):
     """The robot's battery as ``sensor_msgs/BatteryState`` reports it (the Create 3's
     ``/battery_state``): ``percentage`` the charge in [0, 1] (the message's own range),
@@ -548,6 +572,8 @@ class Observation(Message):
     seed: int | None = Field(default=None, ge=0, le=MAX_SEED)
     # the latest LiDAR scan at this step (None: no LiDAR, or none yet)
     scan: Scan | None = None
+    # the latest reading of the Create 3's IR obstacle sensors (None: none yet, or a sim without)
+    proximity: Proximity | None = None
     # what the bridge's collision monitor did to the step that ended with this frame ('': it
     # passed the plan's command unchanged), e.g. "stop: obstacle 0.21 m ahead"
     monitor: str = Field(default="", max_length=MAX_TEXT_CHARS)

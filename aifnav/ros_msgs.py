@@ -6,8 +6,9 @@ bytes into plain Python / numpy values and back, through the ``rosbags`` typesto
 distribution (Humble or Jazzy: the messages used here have the same layout in both).
 
 The TurtleBot 4's ``irobot_create_msgs`` are not in the stock typestores; :func:`typestore`
-registers ``HazardDetection``, ``HazardDetectionVector``, ``KidnapStatus`` and ``DockStatus`` from
-their ``.msg`` text (the layouts of iRobot's irobot_create_msgs).
+registers ``HazardDetection``, ``HazardDetectionVector``, ``KidnapStatus``, ``DockStatus``,
+``IrIntensity`` and ``IrIntensityVector`` from their ``.msg`` text (the layouts of iRobot's
+irobot_create_msgs).
 
 Stamps are float seconds here and ``builtin_interfaces/msg/Time`` on the wire. Decoding anything
 malformed raises :class:`aifnav.protocol.ProtocolError` naming the message type and what was wrong.
@@ -25,6 +26,7 @@ import numpy as np
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from aifnav import proximity
 from aifnav.image import resize
 from aifnav.protocol import (
     MAX_FRAME_ID_CHARS,
@@ -32,6 +34,7 @@ from aifnav.protocol import (
     Battery,
     Dock,
     ProtocolError,
+    Proximity,
     Scan,
     Transform,
 )
@@ -49,6 +52,8 @@ HAZARD_DETECTION = "irobot_create_msgs/msg/HazardDetection"
 HAZARD_DETECTION_VECTOR = "irobot_create_msgs/msg/HazardDetectionVector"
 KIDNAP_STATUS = "irobot_create_msgs/msg/KidnapStatus"
 DOCK_STATUS = "irobot_create_msgs/msg/DockStatus"
+IR_INTENSITY = "irobot_create_msgs/msg/IrIntensity"
+IR_INTENSITY_VECTOR = "irobot_create_msgs/msg/IrIntensityVector"
 BATTERY_STATE = "sensor_msgs/msg/BatteryState"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 
@@ -87,6 +92,16 @@ bool dock_visible
 bool is_docked
 """
 
+IR_INTENSITY_MSG = """\
+std_msgs/Header header
+int16 value
+"""
+
+IR_INTENSITY_VECTOR_MSG = """\
+std_msgs/Header header
+IrIntensity[] readings
+"""
+
 # BatteryState.power_supply_status values (sensor_msgs/msg/BatteryState.msg) by the names
 # protocol.Battery.status uses
 POWER_SUPPLY_STATUS = {0: "unknown", 1: "charging", 2: "discharging", 3: "not_charging",
@@ -113,6 +128,8 @@ def typestore(distro: str = DEFAULT_DISTRO) -> Typestore:
     types.update(get_types_from_msg(HAZARD_DETECTION_VECTOR_MSG, HAZARD_DETECTION_VECTOR))
     types.update(get_types_from_msg(KIDNAP_STATUS_MSG, KIDNAP_STATUS))
     types.update(get_types_from_msg(DOCK_STATUS_MSG, DOCK_STATUS))
+    types.update(get_types_from_msg(IR_INTENSITY_MSG, IR_INTENSITY))
+    types.update(get_types_from_msg(IR_INTENSITY_VECTOR_MSG, IR_INTENSITY_VECTOR))
     store.register(types)
     return store
 
@@ -362,6 +379,51 @@ def decode_hazards(data: bytes, distro: str = DEFAULT_DISTRO) -> list[int]:
 def count_bumps(types: Iterable[int]) -> int:
     """How many of the hazard ``types`` are bumper contacts (the collisions of DESIGN §4)."""
     return sum(1 for kind in types if int(kind) == BUMP)
+
+
+# --------------------------------------------------------------------------- IR obstacle sensors
+
+
+def encode_ir(values: Iterable[int], names: Iterable[str] = proximity.NAMES,
+              stamp: float | None = None, distro: str = DEFAULT_DISTRO) -> bytes:
+    """Readings, one per sensor frame in ``names`` → ``irobot_create_msgs/msg/IrIntensityVector``
+    CDR (each reading's header names its sensor, as the Create 3 sends them)."""
+    t = typestore(distro).types
+    readings = []
+    for name, v in zip(names, values, strict=True):
+        if not -(1 << 15) <= int(v) < (1 << 15):
+            raise ValueError(f"{IR_INTENSITY}.value must fit int16, got {v!r}")
+        readings.append(t[IR_INTENSITY](header=_header(stamp, name, distro), value=int(v)))
+    msg = t[IR_INTENSITY_VECTOR](header=_header(stamp, "base_link", distro), readings=readings)
+    return _encode(msg, IR_INTENSITY_VECTOR, distro)
+
+
+def decode_ir(data: bytes, distro: str = DEFAULT_DISTRO) -> Proximity:
+    """``IrIntensityVector`` CDR → :class:`aifnav.protocol.Proximity`: each reading placed by
+    its header's sensor frame (a namespace prefix such as ``robot1/`` is allowed), -1 for a
+    sensor the message leaves out. An unknown or repeated sensor, or a value outside
+    [0, int16 max], is a ProtocolError naming it."""
+    msg = _decode(data, IR_INTENSITY_VECTOR, distro)
+    if len(msg.readings) > 2 * len(proximity.NAMES):
+        raise ProtocolError(f"{IR_INTENSITY_VECTOR}.readings: at most {2 * len(proximity.NAMES)} "
+                            f"readings, got {len(msg.readings)}")
+    values = [-1] * len(proximity.NAMES)
+    for i, r in enumerate(msg.readings):
+        frame = r.header.frame_id.rpartition("/")[2]
+        if frame not in proximity.NAMES:
+            raise ProtocolError(f"{IR_INTENSITY_VECTOR}.readings[{i}].header.frame_id: not one "
+                                f"of the Create 3's IR sensors, got {r.header.frame_id[:64]!r}")
+        k = proximity.NAMES.index(frame)
+        if values[k] != -1:
+            raise ProtocolError(f"{IR_INTENSITY_VECTOR}.readings[{i}]: {frame} read twice")
+        if r.value < 0:
+            raise ProtocolError(f"{IR_INTENSITY_VECTOR}.readings[{i}].value ({frame}) must be "
+                                f">= 0, got {int(r.value)}")
+        values[k] = int(r.value)
+    try:
+        return Proximity(values=tuple(values), stamp=from_time(msg.header.stamp))
+    except ValueError as exc:  # pydantic's ValidationError is one
+        raise ProtocolError(f"{IR_INTENSITY_VECTOR}: {exc}") from exc
 
 
 # --------------------------------------------------------------------------- the base's status

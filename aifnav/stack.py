@@ -37,6 +37,7 @@ class StackSpec:
     lease_ms: int | None = None
     contact: str = "reflex"  # the sim's contact model (aifnav.sim.room.CONTACT_MODELS)
     monitor: bool | None = None  # the bridge's collision monitor (None: the bridge's default)
+    ir: bool = True  # the sim's IR obstacle readings (the bridge's --ir)
 
     def with_(self, models: str | Path | None = None, **changes) -> StackSpec:
         """A copy with ``changes`` (``models`` None: keep this one's)."""
@@ -95,7 +96,7 @@ class Stack:
             "router": ["router", *self._zenoh(listen=True)],
             "bridge": ["serve", "bridge", "--backend", "sim", "--robot", s.robot,
                        "--lockstep" if s.lockstep else "--realtime", "--contact", s.contact,
-                       *monitor, *self._zenoh()],
+                       *monitor, *([] if s.ir else ["--no-ir"]), *self._zenoh()],
             "worldmodel": [*worldmodel, *the_method, "--robot", s.robot, *self._zenoh()],
             "policy": ["serve", "policy", *the_method, "--robot", s.robot, *self._zenoh()],
             "selector": ["serve", "selector", *the_method, "--robot", s.robot,

@@ -256,6 +256,8 @@ def test_the_robot_graph_sees_the_bridge_node_and_its_endpoints(net):
         "%hazard_detection": ["irobot_create_msgs::msg::dds_::HazardDetectionVector_",
                               rihs(ros_msgs.HAZARD_DETECTION_VECTOR)],
         "%scan": ["sensor_msgs::msg::dds_::LaserScan_", rihs(ros_msgs.LASER_SCAN)],
+        "%ir_intensity": ["irobot_create_msgs::msg::dds_::IrIntensityVector_",
+                          rihs(ros_msgs.IR_INTENSITY_VECTOR)],
         "%kidnap_status": ["irobot_create_msgs::msg::dds_::KidnapStatus_",
                            rihs(ros_msgs.KIDNAP_STATUS)],
         "%battery_state": ["sensor_msgs::msg::dds_::BatteryState_",

@@ -168,6 +168,7 @@ def _fuzz(a, b, rng, n_payloads, bridge, ros, wm, selector, cmds, policy) -> Non
                       protocol.ROS_ODOM: ros_msgs.encode_odometry(0, 0, 0),
                       protocol.ROS_HAZARD: ros_msgs.encode_hazards([]),
                       protocol.ROS_SCAN: ros_msgs.encode_scan(np.ones(360), -np.pi, np.pi / 180),
+                      protocol.ROS_IR: ros_msgs.encode_ir((15,) * 7),
                       protocol.ROS_KIDNAP: ros_msgs.encode_kidnap(False),
                       protocol.ROS_BATTERY: ros_msgs.encode_battery(0.5),
                       protocol.ROS_DOCK: ros_msgs.encode_dock(True, False)}

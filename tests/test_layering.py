@@ -16,7 +16,8 @@ ROOT = Path(__file__).resolve().parent.parent
 # Lowest first: a module may import its own layer and the layers before it, never one after it.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("base", ("aifnav", "aifnav.presets", "aifnav.protocol", "aifnav.atomic", "aifnav.episodes",
-              "aifnav.paths", "aifnav.image", "aifnav.method", "aifnav.method_cli")),
+              "aifnav.paths", "aifnav.image", "aifnav.method", "aifnav.method_cli",
+              "aifnav.proximity")),
     ("wire", ("aifnav.certs", "aifnav.sdnotify", "aifnav.transport", "aifnav.stack",
               "aifnav.router", "aifnav.client")),
     ("sim", ("aifnav.sim",)),

@@ -434,21 +434,25 @@ def test_a_flood_of_bad_scans_changes_nothing(lidar_net, caplog):
 # ------------------------------------------------------------------ the sim bridge
 
 
-def _drive_into_the_wall(zenoh_pair, monitor: bool):
+def drive_a_plan(zenoh_pair, start, steps: int, plan_id: str, ir: bool = True,
+                 **cfg) -> tuple[protocol.BridgeState, list[protocol.Observation]]:
+    """A sim bridge from ``start`` playing ``steps`` steps at 0.3 m/s straight on: its state
+    when the plan is over, and every observation it sent."""
     a, b, _ = zenoh_pair
-    backend = SimBackend(start=WALL, render=False)
-    bridge = Bridge(a, backend, BridgeConfig(backend="sim", monitor=monitor)).start()
+    backend = SimBackend(start=start, render=False, ir=ir)
+    bridge = Bridge(a, backend, BridgeConfig(backend="sim", ir=ir, **cfg)).start()
     obs: list[protocol.Observation] = []
     b.declare_subscriber(protocol.key_obs(), lambda s: obs.append(
         protocol.decode(protocol.Observation, s.payload.to_bytes())))
     try:
-        req = protocol.BridgeResetRequest(pose=protocol.Pose2D(x=WALL[0], y=WALL[1], yaw=WALL[2]),
-                                          episode=1)
+        pose = protocol.Pose2D(x=start[0], y=start[1], yaw=start[2])
         # generous: the first reset makes the EGL context, seconds on a loaded machine
-        transport.request(b, protocol.key_bridge_reset(), req, protocol.Observation, 30.0)
+        transport.request(b, protocol.key_bridge_reset(),
+                          protocol.BridgeResetRequest(pose=pose, episode=1), protocol.Observation,
+                          30.0)
         with Heartbeats(b, 1):
             b.put(protocol.key_plan(), protocol.Plan(
-                plan_id="wall", episode=1, actions=np.tile([[0.3, 0.0]], (15, 1)),
+                plan_id=plan_id, episode=1, actions=np.tile([[0.3, 0.0]], (steps, 1)),
                 stamp=time.time()).encode())
             _until(lambda: len(obs) >= 2, what="the plan running")
             _until(lambda: not bridge.player.active, 10.0, "the plan over")
@@ -458,6 +462,10 @@ def _drive_into_the_wall(zenoh_pair, monitor: bool):
     finally:
         bridge.close()
         backend.close()
+
+
+def _drive_into_the_wall(zenoh_pair, monitor: bool):
+    return drive_a_plan(zenoh_pair, WALL, 15, "wall", monitor=monitor)
 
 
 def test_the_sim_bridges_monitor_stops_a_plan_before_the_wall(zenoh_pair):

@@ -322,6 +322,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="--launch: the bridge's collision monitor on, as on a real robot "
                              "(off in the sim by default, services/robot_bridge/service.py says "
                              "why); its trials go to METHOD-SETTING-monitor")
+    parser.add_argument("--ir", action=argparse.BooleanOptionalAction, default=True,
+                        help="--launch: the sim's Create 3 IR obstacle readings (for the "
+                             "monitor and the range term); --no-ir runs the twin as before them "
+                             "(rows record it, a folder holds one kind)")
     parser.add_argument("--kidnap", type=int, default=None, metavar="STEP",
                         help="sim: lift the robot at STEP of every trial and put it down at a "
                              "free pose drawn from the trial's seed (a new episode: it must "
@@ -355,7 +359,7 @@ def services(args: argparse.Namespace, cfg: MethodConfig, log_dir: Path, launch:
         args.lease_ms = launch_lease_ms(args.lease_ms)
         spec = StackSpec(method=cfg, robot=args.robot, seed=args.seed, models=Path(args.models),
                          lease_ms=args.lease_ms, contact=args.contact,
-                         monitor=getattr(args, "monitor", None))
+                         monitor=getattr(args, "monitor", None), ir=getattr(args, "ir", True))
         stack = Stack(spec, log_dir).start()
         args.connect, args.mode, args.no_multicast_scouting = [stack.endpoint], "client", True
     session, client = open_client(args)
@@ -400,6 +404,13 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"{out} holds trials with the collision monitor "
                          f"{'on' if True in had else 'off'}: use --{'' if True in had else 'no-'}"
                          f"monitor or another --out")
+    # rows from before the IR sensors ran without them
+    had_ir = {bool(r.get("ir", False)) for r in done.values()}
+    ir = getattr(args, "ir", True)
+    if had_ir and had_ir != {bool(ir)}:
+        on = True in had_ir
+        raise SystemExit(f"{out} holds trials with the IR sensors {'on' if on else 'off'}: use "
+                         f"--{'' if on else 'no-'}ir or another --out")
     max_steps = max_steps_of(args.setting, args.max_steps)
     # rows from before the limit was written ran under the paper's MAX_STEPS unless told
     # otherwise: only rows that name theirs are checked
@@ -440,6 +451,7 @@ def run(args: argparse.Namespace) -> int:
                                       max_steps, in_goal_fn(spec), recorder=recorder)
             row = {**result.row(), "method": cfg.name, "method_label": cfg.label(),
                    "setting": args.setting, "contact": args.contact, "monitor": args.monitor,
+                   "ir": ir,
                    "seed": args.seed, "max_steps": max_steps,
                    "reports": result.reports}
             with jsonl.open("a") as fh:

@@ -61,6 +61,7 @@ import math
 import numpy as np
 
 from aifnav.presets import CAMERA_HW, DT, MAX_ANGULAR, MAX_LINEAR, MIN_LINEAR
+from aifnav.sim.ir import IrSensors
 from aifnav.sim.layout import ROOM_L, ROOM_W, finish_for, items_for
 from aifnav.sim.lidar import Lidar, LidarScan
 from aifnav.sim.robot import ContactQuery, Pose, WheelOdometry, unicycle_substeps, wrap
@@ -88,6 +89,7 @@ BACKUP_CAP = 0.2
 
 # the LiDAR noise's stream of a seed: np.random.default_rng([seed, LIDAR_STREAM])
 LIDAR_STREAM = 22
+IR_STREAM = 23  # ... and the IR obstacle sensors'
 
 HAZARD_BUMP = "bump"  # /hazard_detection BUMP: the bumper pressed in the step
 HAZARD_BACKUP_LIMIT = "backup_limit"  # /hazard_detection BACKUP_LIMIT: a backward motion refused
@@ -123,8 +125,10 @@ class Room:
         # the LiDAR's noise has its own stream, so a scan never shifts the odometry's draws (and
         # with them every lockstep trial recorded before the LiDAR)
         self.lidar_rng = np.random.default_rng([seed, LIDAR_STREAM])
+        self.ir_rng = np.random.default_rng([seed, IR_STREAM])
         self._camera = None
         self._lidar = None
+        self._ir = None
         self._in_contact = False
         self._free_grids: dict[tuple[float, float], np.ndarray] = {}
         self.pose: Pose | None = None
@@ -319,10 +323,14 @@ class Room:
         return self._camera.render(self.data)
 
     def seed_lidar(self, seed: int) -> None:
-        """The LiDAR's noise of an episode, from its trial's seed (apart from the odometry's)."""
+        """The LiDAR's and the IR sensors' noise of an episode, from its trial's seed (apart
+        from the odometry's and from each other's)."""
         self.lidar_rng = np.random.default_rng([int(seed), LIDAR_STREAM])
+        self.ir_rng = np.random.default_rng([int(seed), IR_STREAM])
         if self._lidar is not None:
             self._lidar.rng = self.lidar_rng
+        if self._ir is not None:
+            self._ir.rng = self.ir_rng
 
     def scan(self, pose: Pose | None = None, stamp: float = 0.0) -> LidarScan:
         """The RPLIDAR A1M8's scan at the current pose (or at ``pose``), :mod:`aifnav.sim.lidar`;
@@ -333,6 +341,16 @@ class Room:
         if self._lidar is None:
             self._lidar = Lidar(self.model, self.data, rng=self.lidar_rng)
         return self._lidar.scan(pose, self.steps, stamp)
+
+    def ir(self, pose: Pose | None = None) -> tuple[int, ...]:
+        """The Create 3's seven IR readings at the current pose (or at ``pose``),
+        :mod:`aifnav.sim.ir`, in :data:`aifnav.proximity.NAMES`' order."""
+        pose = self.pose if pose is None else _pose3(pose, "pose")
+        if pose is None:
+            raise RuntimeError("Room.ir called before Room.reset")
+        if self._ir is None:
+            self._ir = IrSensors(self.model, self.data, rng=self.ir_rng)
+        return self._ir.read(pose)
 
     # --- geometry ----------------------------------------------------------------------------
     def is_free(self, pose: Pose, clearance: float = 0.0) -> bool:

@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
-from aifnav.protocol import Battery, Dock, Scan
+from aifnav.protocol import Battery, Dock, Proximity, Scan
 from services.robot_bridge.frame import Frame
 
 
@@ -87,4 +87,8 @@ class StreamingBackend(Backend, Protocol):
 
     def latest_scan(self) -> tuple[Scan | None, float]:
         """The latest LiDAR scan in the base frame (None: none yet) and its age, s."""
+        ...
+
+    def latest_proximity(self) -> tuple[Proximity | None, float]:
+        """The latest IR obstacle readings (None: none yet) and their age, s."""
         ...

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aifnav.protocol import Scan
+from aifnav.protocol import Proximity, Scan
 
 
 @dataclass
@@ -17,3 +17,4 @@ class Frame:
     pose: tuple[float, float, float] | None = None  # ground truth, sim only
     stamp: float = 0.0
     scan: Scan | None = None  # the latest LiDAR scan (sim: taken at the frame's pose)
+    proximity: Proximity | None = None  # the latest IR obstacle readings (sim: at the pose)

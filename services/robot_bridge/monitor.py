@@ -25,6 +25,13 @@ first) and are ignored, as are non-finite ranges (REP 117: ``+inf`` nothing ther
 within the A1M8's 0.15 m, which from 4 cm behind the centre lies inside the footprint but for a
 2 cm sliver behind it).
 
+**The IR obstacle sensors** (the Create 3's seven, :mod:`aifnav.proximity`) see what stands
+below the scan's plane, 0.193 m up: a chair's base. Each sensor that reads something is one more
+obstacle point, at its distance along its heading, judged as the scan's points are. One such
+point counts as ``min_points`` scan points: a reading is already the sensor's whole cone, where
+one LiDAR return is one ray. Readings older than ``max_age_s`` are left out (the Create 3 sends
+62 a second); no readings at all change nothing, since the scan is what vouches for free space.
+
 A stale scan (older than ``max_age_s``) or none at all is not trusted as clear: translation
 stops, rotation passes. Stopping is the choice because the scan is the only evidence of free
 space the monitor has, and a driver that dies or a link that drops /scan would otherwise turn
@@ -39,8 +46,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from aifnav import proximity
 from aifnav.presets import MONITOR_SLOW_MARGIN, MONITOR_STOP_MARGIN, ROBOT_RADIUS
-from aifnav.protocol import Scan
+from aifnav.protocol import Proximity, Scan
 
 PASS, SLOW, STOP = "pass", "slow", "stop"
 
@@ -116,9 +124,10 @@ class CollisionMonitor:
         c = self.cfg
         return (least < c.hard_margin) | ((least < c.stop_margin) & (least < nearest - c.tolerance))
 
-    def check(self, cmd: tuple[float, float], scan: Scan | None, age: float = 0.0) -> Verdict:
+    def check(self, cmd: tuple[float, float], scan: Scan | None, age: float = 0.0,
+              ir: Proximity | None = None, ir_age: float = float("inf")) -> Verdict:
         """The verdict on ``cmd`` (v m/s, w rad/s) given the latest ``scan`` taken ``age`` s ago
-        (None: no scan yet)."""
+        (None: no scan yet) and the latest IR readings ``ir``, ``ir_age`` s old (None: none)."""
         c = self.cfg
         v, w = float(cmd[0]), float(cmd[1])
         if v == 0.0 and w == 0.0:
@@ -127,22 +136,30 @@ class CollisionMonitor:
             why = "no scan" if scan is None else f"scan {age:.2f} s old"
             return Verdict((0.0, w), STOP, f"stop: {why} (max {c.max_age_s} s)")
         pts = scan_points(scan)
+        by_ir = np.zeros(len(pts), bool)
+        if ir is not None and ir_age <= c.max_age_s:
+            more = proximity.points(np.asarray(ir.values))
+            pts = np.concatenate([pts, more])
+            by_ir = np.concatenate([by_ir, np.ones(len(more), bool)])
+        weight = np.where(by_ir, float(c.min_points), 1.0)
         now = np.linalg.norm(pts, axis=1) - c.radius
         keep = now >= -c.self_margin
-        pts, now = pts[keep], now[keep]
+        pts, now, weight, by_ir = pts[keep], now[keep], weight[keep], by_ir[keep]
         t = c.horizon_s + max(0.0, age)
         nearest = float(now.min()) if len(now) else np.inf
         least = self._approach(pts, now, (v, w), t)
         into_stop = self._into_stop(least, nearest)
-        if into_stop.sum() >= c.min_points:
+        if weight[into_stop].sum() >= c.min_points:
             i = int(np.argmin(np.where(into_stop, now, np.inf)))
             turning = self._into_stop(self._approach(pts, now, (0.0, w), t), nearest)
-            turn = w if turning.sum() < c.min_points else 0.0
+            turn = w if weight[turning].sum() < c.min_points else 0.0
+            seen = " (IR)" if by_ir[i] else ""
             return Verdict((0.0, turn), STOP,
-                           f"stop: obstacle {now[i]:.2f} m {_where(pts[i])}")
+                           f"stop: obstacle {now[i]:.2f} m {_where(pts[i])}{seen}")
         into_slow = least < c.slow_margin
-        if into_slow.sum() >= c.min_points:
+        if weight[into_slow].sum() >= c.min_points:
             i = int(np.argmin(np.where(into_slow, now, np.inf)))
+            seen = " (IR)" if by_ir[i] else ""
             return Verdict((v * c.slow_ratio, w * c.slow_ratio), SLOW,
-                           f"slow: obstacle {now[i]:.2f} m {_where(pts[i])}")
+                           f"slow: obstacle {now[i]:.2f} m {_where(pts[i])}{seen}")
         return Verdict((v, w), PASS)

@@ -50,6 +50,8 @@ class Ros2Backend:
         self._bumping = False
         self._scan: protocol.Scan | None = None
         self._scan_at = 0.0  # monotonic receipt time (the robot's clock may differ from ours)
+        self._ir: protocol.Proximity | None = None  # the Create 3's IR obstacle sensors
+        self._ir_at = 0.0
         self.collisions = 0
         self.errors = 0
         # the base's status (issue 25), each replaced whole by its handler: the bridge reads
@@ -70,6 +72,7 @@ class Ros2Backend:
     def subscriptions(self) -> dict[str, Callable[[bytes], None]]:
         return {self.image_topic: self.on_image, protocol.ROS_ODOM: self.on_odom,
                 protocol.ROS_HAZARD: self.on_hazard, protocol.ROS_SCAN: self.on_scan,
+                protocol.ROS_IR: self.on_ir,
                 protocol.ROS_KIDNAP: self.on_kidnap, protocol.ROS_BATTERY: self.on_battery,
                 protocol.ROS_DOCK: self.on_dock, protocol.ROS_TF: self.on_tf,
                 protocol.ROS_TF_STATIC: self.on_tf_static}
@@ -79,7 +82,9 @@ class Ros2Backend:
         image = ros_msgs.COMPRESSED_IMAGE if self.compressed else ros_msgs.IMAGE
         return {self.image_topic: image, protocol.ROS_ODOM: ros_msgs.ODOMETRY,
                 protocol.ROS_HAZARD: ros_msgs.HAZARD_DETECTION_VECTOR,
-                protocol.ROS_SCAN: ros_msgs.LASER_SCAN, protocol.ROS_KIDNAP: ros_msgs.KIDNAP_STATUS,
+                protocol.ROS_SCAN: ros_msgs.LASER_SCAN,
+                protocol.ROS_IR: ros_msgs.IR_INTENSITY_VECTOR,
+                protocol.ROS_KIDNAP: ros_msgs.KIDNAP_STATUS,
                 protocol.ROS_BATTERY: ros_msgs.BATTERY_STATE,
                 protocol.ROS_DOCK: ros_msgs.DOCK_STATUS, protocol.ROS_TF: ros_msgs.TF_MESSAGE,
                 protocol.ROS_TF_STATIC: ros_msgs.TF_MESSAGE}
@@ -126,6 +131,12 @@ class Ros2Backend:
         scan = ros_msgs.decode_scan_in_base(payload, self.scan_mount, self.distro)
         with self._lock:
             self._scan, self._scan_at = scan, time.monotonic()
+
+    def on_ir(self, payload: bytes) -> None:
+        """The latest IR obstacle readings; a bad message leaves the last ones as they were."""
+        ir = ros_msgs.decode_ir(payload, self.distro)
+        with self._lock:
+            self._ir, self._ir_at = ir, time.monotonic()
 
     def on_kidnap(self, payload: bytes) -> None:
         """``/kidnap_status``: the base says it is lifted (wheel drop and cliff sensors) or
@@ -186,6 +197,13 @@ class Ros2Backend:
                 return None, float("inf")
             return self._scan, time.monotonic() - self._scan_at
 
+    def latest_proximity(self) -> tuple[protocol.Proximity | None, float]:
+        """(the latest IR obstacle readings or None, their age in s from their receipt)."""
+        with self._lock:
+            if self._ir is None:
+                return None, float("inf")
+            return self._ir, time.monotonic() - self._ir_at
+
     # ---- bridge → robot
 
     def command(self, v: float, w: float) -> bytes:
@@ -200,7 +218,8 @@ class Ros2Backend:
             collision = self._bumps_since_frame > 0
             self._bumps_since_frame = 0
             odom = self._odom if self._odom is not None else (0.0, 0.0, 0.0)
-            return Frame(self._image, odom, collision, None, self._image_stamp, self._scan)
+            return Frame(self._image, odom, collision, None, self._image_stamp, self._scan,
+                         self._ir)
 
     def close(self) -> None:
         """Nothing to release: the robot's topics belong to the bridge's session."""

@@ -107,6 +107,7 @@ class BridgeConfig(BaseModel):
     seed: int = 0
     contact: str = DEFAULT_CONTACT  # the room's contact model (aifnav.sim.room.CONTACT_MODELS)
     lidar: bool = True  # sim: every observation carries the simulated RPLIDAR's scan
+    ir: bool = True  # sim: ... and the Create 3's IR obstacle readings (aifnav/sim/ir.py)
     # the collision monitor (monitor.py); None: on for a real robot (a streaming backend), off
     # in the sim (the module's docstring says why)
     monitor: bool | None = None
@@ -515,7 +516,8 @@ class Bridge:
             image=protocol.Image.from_array(frame.image, self.cfg.encoding, self.cfg.jpeg_quality),
             odom=protocol.Pose2D(x=frame.odom[0], y=frame.odom[1], yaw=frame.odom[2]),
             action=action, collision=frame.collision, plan_id=plan_id, lockstep=self.lockstep,
-            seed=self.seed, scan=frame.scan, monitor=self._note, kidnapped=self.kidnapped,
+            seed=self.seed, scan=frame.scan, proximity=frame.proximity, monitor=self._note,
+            kidnapped=self.kidnapped,
             **self._power())
         self._note = ""
         self._obs_bytes = obs.encode()
@@ -528,21 +530,24 @@ class Bridge:
 
     def _advance(self, cmd: tuple[float, float], dt: float, plan_id: str) -> None:
         with self._sim_lock:
-            # the sim's scan came with the frame that ended the last step: never stale
-            scan = self.last_frame.scan if self.last_frame is not None else None
-            cmd = self._monitored(cmd, plan_id, scan, 0.0)
+            # the sim's scan and IR readings came with the frame that ended the last step:
+            # never stale
+            last = self.last_frame
+            cmd = self._monitored(cmd, plan_id, last.scan if last else None, 0.0,
+                                  last.proximity if last else None, 0.0)
             self.last_cmd = cmd
             frame = self.backend.step(cmd[0], cmd[1], dt)
             self.step += 1
             self._publish(frame, cmd, plan_id)
 
     def _monitored(self, cmd: tuple[float, float], plan_id: str, scan: protocol.Scan | None,
-                   age: float) -> tuple[float, float]:
+                   age: float, ir: protocol.Proximity | None = None,
+                   ir_age: float = float("inf")) -> tuple[float, float]:
         """``cmd`` through the collision monitor (unchanged when it is off); a stop drops the
         plan (and its queue): the rest was planned for a motion the robot will not make."""
         if self.monitor is None:
             return cmd
-        verdict = self.monitor.check(cmd, scan, age)
+        verdict = self.monitor.check(cmd, scan, age, ir, ir_age)
         if verdict.action == PASS:
             return cmd
         if verdict.action == STOP:
@@ -626,7 +631,8 @@ class Bridge:
             cmd = due[2] if due else (0.0, 0.0)
             if due:
                 quiet_since = now
-                cmd = self._monitored(cmd, due[0], *self.backend.latest_scan())
+                cmd = self._monitored(cmd, due[0], *self.backend.latest_scan(),
+                                      *self.backend.latest_proximity())
             # After a plan ends keep sending zero for a while, then fall silent so a joystick or
             # the robot's own dock/undock actions can drive it.
             if due or now - quiet_since < self.cfg.zero_hold_s:
@@ -691,7 +697,7 @@ Start = tuple[float, float, float] | None  # sim: the pose to start at (--start-
 
 def _sim(cfg: BridgeConfig, start: Start) -> Backend:
     return SimBackend(variant=cfg.variant, seed=cfg.seed, start=start, contact=cfg.contact,
-                      lidar=cfg.lidar)
+                      lidar=cfg.lidar, ir=cfg.ir)
 
 
 def _ros2(cfg: BridgeConfig, start: Start) -> Backend:
@@ -727,6 +733,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                              "freeze: the step stops at contact)")
     parser.add_argument("--lidar", action=argparse.BooleanOptionalAction, default=True,
                         help="sim: the simulated RPLIDAR A1M8's scan in every observation")
+    parser.add_argument("--ir", action=argparse.BooleanOptionalAction, default=True,
+                        help="sim: the Create 3's IR obstacle readings in every observation (the "
+                             "monitor and the range term take them beside the scan)")
     parser.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=None,
                         help="the collision monitor on the scan (default: on for ros2, off in "
                              "the sim)")
@@ -763,7 +772,7 @@ def run(args: argparse.Namespace) -> int:
                        stamped=args.stamped, cmd_topic=args.cmd_topic, distro=args.distro,
                        control_hz=args.control_hz,
                        ros_transport=args.ros_transport, domain_id=args.domain_id,
-                       lidar=args.lidar, monitor=args.monitor)
+                       lidar=args.lidar, ir=args.ir, monitor=args.monitor)
     start = None
     if args.start_pattern is not None:
         p = PATTERNS[args.start_pattern]

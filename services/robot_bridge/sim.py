@@ -13,7 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from aifnav import presets
-from aifnav.protocol import Scan
+from aifnav.protocol import Proximity, Scan
 from aifnav.sim.patterns import PATTERNS
 from aifnav.sim.room import DEFAULT_CONTACT, Room
 from services.robot_bridge.frame import Frame
@@ -29,15 +29,17 @@ class SimBackend:
     def __init__(self, variant: str = "main", seed: int = 0,
                  camera_hw: tuple[int, int] = presets.CAMERA_HW,
                  start: tuple[float, float, float] | None = None, render: bool = True,
-                 contact: str = DEFAULT_CONTACT, lidar: bool = True) -> None:
+                 contact: str = DEFAULT_CONTACT, lidar: bool = True, ir: bool = True) -> None:
         """``lidar``: every frame carries the RPLIDAR A1M8's scan at its pose
-        (:mod:`aifnav.sim.lidar`, ~1 ms a scan). ``render`` False: every frame repeats the view
+        (:mod:`aifnav.sim.lidar`, ~1 ms a scan); ``ir``: and the Create 3's IR obstacle
+        readings (:mod:`aifnav.sim.ir`, ~0.4 ms). ``render`` False: every frame repeats the view
         rendered at the last reset (physics and odometry still run): for benchmarks that
         measure the services, not what they see (``benchmarks/fleet.py``; a frame costs 4–5 ms
         to render here). ``contact``: the room's contact model
         (``aifnav.sim.room.CONTACT_MODELS``; the Create 3's reflexes by default)."""
         self.render = render
         self.lidar = lidar
+        self.ir = ir
         self.contact = contact
         self._still = None  # the view at the last reset (render False)
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mujoco")
@@ -80,7 +82,8 @@ class SimBackend:
             image = self._still = self.room.render()
         stamp = time.time()
         return Frame(image, tuple(self.room.odom), collision, tuple(self.room.pose), stamp,
-                     self._scan(stamp) if self.lidar else None)
+                     self._scan(stamp) if self.lidar else None,
+                     Proximity(values=self.room.ir(), stamp=stamp) if self.ir else None)
 
     def _scan(self, stamp: float) -> Scan:
         s = self.room.scan(stamp=stamp)

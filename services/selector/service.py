@@ -47,7 +47,7 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel, Field
 
-from aifnav import presets, protocol, sdnotify, transport
+from aifnav import presets, protocol, proximity, sdnotify, transport
 from aifnav.episodes import EpisodeGate
 from aifnav.method import MethodConfig, resolve
 from aifnav.method_cli import add_method_args, method_from_args
@@ -492,12 +492,15 @@ class Selector:
                     rest: np.ndarray | None) -> np.ndarray | None:
         """The range modality's term (C, T_F) from the latest scan, when the method uses it
         (``range.enabled``): the surprise of the clearance each candidate would keep after the
-        rest of the running plan. None without a scan (a robot without a LiDAR)."""
+        rest of the running plan, to the scan's points and the IR sensors' (when the robot
+        sends them). None without a scan (a robot without a LiDAR)."""
         if not self.range.enabled or obs.scan is None:
             return None
         s = obs.scan
         points = clearance.scan_points(s.ranges, s.angle_min, s.angle_increment, s.range_min,
                                        s.range_max, (*s.origin, 0.0))
+        if obs.proximity is not None:  # what stands below the scan's plane (aifnav/proximity.py)
+            points = np.concatenate([points, proximity.points(np.asarray(obs.proximity.values))])
         keep = clearance.clearance(points, futures, self.range.radius, self.cfg.dt, rest)
         return clearance.surprise(keep, self.range.keep, self.range.softness)
 
