@@ -1,7 +1,9 @@
 """The simulated RPLIDAR A1M8's cost (issue 22): ms per scan, one ``mj_multiRay`` for all rays
-against an ``mj_ray`` loop, over ray counts; what a scan adds to one sim bridge step (the
-step with and without it, the scan's wire validation and its share of an observation); and
-the collision monitor's check and a LaserScan's decoding, both on every control tick.
+against an ``mj_ray`` loop, over ray counts; what a scan and the Create 3's IR readings add to
+one sim bridge step (the step without either, with the scan, with both; the scan's wire
+validation and its share of an observation); and the collision monitor's check (on the scan,
+and with the IR readings) and a LaserScan's and an IrIntensityVector's decoding, each on every
+control tick.
 
     python benchmarks/lidar.py [--reps 200] [--variant main]
 
@@ -21,6 +23,7 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from aifnav import protocol, ros_msgs  # noqa: E402
+from aifnav.sim.ir import IrSensors  # noqa: E402
 from aifnav.sim.lidar import Lidar  # noqa: E402
 from aifnav.sim.room import Room  # noqa: E402
 from services.robot_bridge.monitor import CollisionMonitor  # noqa: E402
@@ -75,26 +78,37 @@ def main() -> None:
     decode = _median_ms(ros_msgs.decode_scan, [(cdr,)] * args.reps)
     mon = CollisionMonitor()
     check = _median_ms(mon.check, [((0.3, 0.5), protocol.Scan(**wire), 0.0)] * args.reps)
+    sensors = IrSensors(room.model, room.data)
+    ir_read = _median_ms(sensors.read, [(p,) for p in poses])
+    ir = protocol.Proximity(values=sensors.read(poses[0]))
+    check_ir = _median_ms(mon.check, [((0.3, 0.5), protocol.Scan(**wire), 0.0, ir, 0.0)]
+                          * args.reps)
+    ir_cdr = ros_msgs.encode_ir(ir.values)
+    ir_decode = _median_ms(ros_msgs.decode_ir, [(ir_cdr,)] * args.reps)
     room.close()
 
     print("\n| per step (360 rays) | ms |\n|---|---|")
-    # the two backends step in turn, so a busy machine slows both alike
-    backends = {on: SimBackend(variant=args.variant, start=poses[0], lidar=on)
-                for on in (False, True)}
-    times: dict[bool, list[float]] = {False: [], True: []}
-    for k in range(2 * min(args.reps, 100) + 2):
-        on = bool(k % 2)
+    # the backends step in turn, so a busy machine slows them alike
+    kinds = {"neither": (False, False), "lidar": (True, False), "lidar + IR": (True, True)}
+    backends = {k: SimBackend(variant=args.variant, start=poses[0], lidar=lidar, ir=on_ir)
+                for k, (lidar, on_ir) in kinds.items()}
+    times: dict[str, list[float]] = {k: [] for k in kinds}
+    for k in range(len(kinds) * (min(args.reps, 100) + 1)):
+        kind = list(kinds)[k % len(kinds)]
         t = time.perf_counter()
-        backends[on].step(0.05, 0.3, 0.2)
-        if k >= 2:  # the first of each warms its renderer
-            times[on].append(time.perf_counter() - t)
-    for on, be in backends.items():
+        backends[kind].step(0.05, 0.3, 0.2)
+        if k >= len(kinds):  # the first of each warms its renderer
+            times[kind].append(time.perf_counter() - t)
+    for kind, be in backends.items():
         be.close()
-        ms = 1e3 * statistics.median(times[on])
-        print(f"| sim step + render + frame, lidar {'on' if on else 'off'} | {ms:.3f} |")
+        ms = 1e3 * statistics.median(times[kind])
+        print(f"| sim step + render + frame, {kind} | {ms:.3f} |")
+    print(f"| IR readings, 7 sensors x 5 rays | {ir_read:.3f} |")
     print(f"| Scan validation (protocol.Scan) | {validate:.3f} |")
     print(f"| monitor check, one control tick | {check:.3f} |")
+    print(f"| ... with the IR readings | {check_ir:.3f} |")
     print(f"| LaserScan CDR decode (rosbags) | {decode:.3f} |")
+    print(f"| IrIntensityVector CDR decode (rosbags) | {ir_decode:.3f} |")
     print(f"| observation bytes | {plain} without, {len(obs.encode())} with the scan |")
 
 

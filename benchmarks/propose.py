@@ -4,7 +4,10 @@
 
 Weights are random (the cost does not depend on them). "zenoh" rows time the whole round trip
 over a loopback zenoh link with shared memory off: encode two 240×320 JPEG images, query, decode
-and resize on the service side, propose, reply, decode.
+and resize on the service side, propose, reply, decode. On the CPU the diffusion policy samples
+through its UNet's plan (``aifnav/models/policy/unet_plan.py``); its "direct, modules" row, timed
+side by side with "direct" (the repeats taken in turn), is the same call through the UNet's
+modules, as before issue 24, and the line under the table says how far the two answers differ.
 """
 
 from __future__ import annotations
@@ -24,14 +27,18 @@ from aifnav.models.policy.registry import POLICIES
 from services.policy.service import serve  # the round trip through the service itself
 
 
-def timed(fn, repeats: int) -> tuple[float, float]:
-    fn()  # warm-up
-    ts = []
+def timed(fns, repeats: int) -> list[tuple[float, float]]:
+    """Median and best ms of each of ``fns``, their repeats taken in turn (1, 2, …, then again),
+    so that a change of load meets them all."""
+    for fn in fns:
+        fn()  # warm-up
+    ts = [[] for _ in fns]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(1000 * (time.perf_counter() - t0))
-    return statistics.median(ts), min(ts)
+        for fn, t in zip(fns, ts, strict=True):
+            t0 = time.perf_counter()
+            fn()
+            t.append(1000 * (time.perf_counter() - t0))
+    return [(statistics.median(t), min(t)) for t in ts]
 
 
 def zenoh_round_trip(policy, repeats: int) -> tuple[float, float]:
@@ -56,7 +63,7 @@ def zenoh_round_trip(policy, repeats: int) -> tuple[float, float]:
             transport.request(b, protocol.key_propose("bench"), req, protocol.ProposeReply, 60)
 
         try:
-            return timed(call, repeats)
+            return timed([call], repeats)[0]
         finally:
             stop.set()
             th.join(5)
@@ -74,15 +81,30 @@ def main() -> None:
     rng = np.random.default_rng(0)
     imgs = [rng.integers(0, 255, (120, 160, 3), dtype=np.uint8) for _ in range(2)]
     past = np.zeros((2, 2), np.float32)
-    rows = []
+    rows, diffs = [], []
     for preset in args.presets.split(","):
         for kind in ("diffusion", "gsp"):
             cfg = model_config(kind, preset)
             policy = POLICIES[kind](cfg).to(args.device).eval()
             params = sum(q.numel() for q in policy.parameters())
-            med, best = timed(lambda pol=policy: pol.propose(imgs, past, 8, seed=0),
-                              args.repeats)
-            rows.append((kind, preset, "direct", params, med, best))
+
+            def propose(pol=policy):
+                return pol.propose(imgs, past, 8, seed=0)
+
+            def modules(pol=policy):  # the diffusion policy as before issue 24
+                pol.use_plan = False
+                try:
+                    return propose(pol)
+                finally:
+                    pol.use_plan = True
+
+            calls = {"direct": propose}
+            if kind == "diffusion":
+                calls["direct, modules"] = modules
+                diffs.append((preset, np.abs(propose() - modules()).max()))
+            for call, (med, best) in zip(calls, timed(list(calls.values()), args.repeats),
+                                         strict=True):
+                rows.append((kind, preset, call, params, med, best))
             if not args.no_zenoh and preset == "cpu":
                 med, best = zenoh_round_trip(policy, args.repeats)
                 rows.append((kind, preset, "zenoh", params, med, best))
@@ -92,6 +114,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for kind, preset, call, params, med, best in rows:
         print(f"| {kind} | {preset} | {call} | {params:,} | {med:.1f} | {best:.1f} |")
+    for preset, diff in diffs:
+        print(f"\ndiffusion, {preset}: max |direct − direct, modules| = {diff:.2g}")
 
 
 if __name__ == "__main__":

@@ -48,7 +48,9 @@ def feature_outputs(model) -> list[float]:
 
 
 def policy_outputs(policy) -> list[float]:
-    """Every 8th step of 4 seeded candidates (64 values)."""
+    """Every 8th step of 4 seeded candidates (64 values); the diffusion policy through its UNet's
+    modules, as they were recorded (its plan: tests/test_policy_fast.py)."""
+    policy.use_plan = False
     cand = policy.propose(inputs()[2], np.array([[0.1, 0.0], [0.12, 0.1]], np.float32), 4, seed=0)
     return cand[:, 2::8].flatten().tolist()
 

@@ -28,7 +28,10 @@ GOLDEN = Path(__file__).parent / "golden" / "outcome-case4-seed0.npz"
 
 
 @contextlib.contextmanager
-def _stack(cfg):
+def _stack(cfg, modules: bool = False):
+    """``modules``: the diffusion policy samples through its UNet's modules, the code the golden
+    decisions were recorded with (its faster plan, the default, equals it to float rounding only:
+    tests/test_policy_fast.py)."""
     import zenoh
     from conftest import free_port
 
@@ -47,6 +50,7 @@ def _stack(cfg):
     engine = load_engine(cfg, paths.MODELS, "cpu")
     wm = WorldModelService(a, engine, ["tb4"], engine.kind, method_label=cfg.label()).start()
     policy = policy_service.build_policy(cfg, paths.MODELS, a)
+    policy.use_plan = not modules
     stop = threading.Event()
     serving = threading.Thread(target=policy_service.serve, daemon=True,
                                args=(a, "tb4", policy, stop, 16, cfg.label()))
@@ -71,7 +75,7 @@ def _stack(cfg):
 @pytest.fixture(scope="module")
 def stack():
     """The cpu preset: what the golden decisions were recorded with."""
-    with _stack(resolve("outcome")) as s:
+    with _stack(resolve("outcome"), modules=True) as s:
         yield s
 
 

@@ -9,6 +9,7 @@ sequence, so its length must be a multiple of 2^(levels − 1) (see ``DiffusionC
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -84,10 +85,15 @@ class ConditionalUnet1D(nn.Module):
                                    nn.Conv1d(down_dims[0], action_dim, 1))
         self.factor = 2 ** (len(down_dims) - 1)
 
-    def forward(self, x: torch.Tensor, k: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, k: torch.Tensor, global_cond: torch.Tensor,
+                plan: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+        """``plan``: this step of a ``unet_plan.SamplingPlan`` built for k and global_cond, the
+        faster inference path (same numbers to float rounding); without it, the modules."""
         if x.shape[1] % self.factor:
             raise ValueError(f"sequence length must be a multiple of {self.factor}, "
                              f"got {x.shape[1]}")
+        if plan is not None:
+            return plan(x)
         cond = torch.cat([self.step_encoder(k), global_cond], dim=-1)  # (B, cond)
         h = x.transpose(1, 2)  # (B, 2, T)
         skips = []
