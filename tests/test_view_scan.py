@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from aifnav import protocol
+from aifnav import protocol, proximity
 from aifnav.view import scan as S
 from aifnav.view.channels import TOPICS, View, efe_row
 from aifnav.view.replay import read_mcap, render, scan_xy
@@ -36,12 +36,16 @@ def _scan(stamp: float) -> protocol.Scan:
                          range_max=12.0, ranges=_ranges(), origin=(-0.04, 0.01), stamp=stamp)
 
 
+IR = (15, 15, 700, 699, 15, 15, -1)  # the front-left pair read a surface 6 cm off; one unsent
+
+
 def _obs(k: int, t0: float, scan: bool = True, monitor: str = "") -> protocol.Observation:
     t = t0 + 0.2 * k
     image = protocol.Image.from_array(np.full((24, 32, 3), 40 * k, np.uint8), "jpeg")
     return protocol.Observation(episode=2, step=k, stamp=t, image=image,
                                 odom=protocol.Pose2D(x=0.1 * k, y=0.0, yaw=0.2 * k),
-                                scan=_scan(t - 0.05) if scan else None, monitor=monitor)
+                                scan=_scan(t - 0.05) if scan else None, monitor=monitor,
+                                proximity=protocol.Proximity(values=IR, stamp=t) if scan else None)
 
 
 def _seconds(ts) -> float:
@@ -63,7 +67,7 @@ def recording(tmp_path):
     for o in obs:
         view.on_obs(o)
     view.close()
-    assert view.counts["scan"] == 2 and view.counts["zones"] == 3
+    assert view.counts["scan"] == 2 and view.counts["zones"] == 3 and view.counts["ir"] == 2
     return tmp_path / "scan.mcap", obs
 
 
@@ -93,6 +97,18 @@ def test_the_scan_is_a_foxglove_laser_scan_in_the_base_frame(recording):
     # its finite returns, placed as the monitor places them
     want = M.scan_points(obs[0].scan)
     assert np.allclose(scan_xy(msg), want, atol=1e-6)
+
+
+def test_the_ir_sensors_are_rays_to_their_returns(recording):
+    path, obs = recording
+    rays = [r.message.entities[0] for r in read_mcap(path)[TOPICS["ir"]]]
+    assert len(rays) == 2 and rays[0].frame_id == "base_link" and rays[0].frame_locked
+    assert {kv.key: kv.value for kv in rays[0].metadata} == dict(
+        zip(proximity.NAMES, map(str, IR), strict=True))
+    ends = np.array([[ln.points[1].x, ln.points[1].y] for ln in rays[0].lines
+                     if ln.color.a == 1.0])  # the two that read something
+    assert np.allclose(ends, proximity.points(np.array(IR)), atol=1e-6)  # as the monitor reads
+    assert all(ln.points[0].z == pytest.approx(proximity.HEIGHT) for ln in rays[0].lines)
 
 
 def test_the_zones_ring_the_footprint_in_the_colour_of_the_verdict(recording):

@@ -18,6 +18,8 @@ the same channels:
 - ``/scan`` (``foxglove.LaserScan``) and ``/monitor/zones`` (``foxglove.SceneUpdate``): the
   LiDAR scan of every observation that has one, in ``base_link``, and the bridge's collision
   monitor zones round the footprint in the colour of that step's verdict (``aifnav.view.scan``);
+- ``/ir`` (``foxglove.SceneUpdate``): the Create 3's IR obstacle sensors of every observation
+  that has them, one ray each in ``base_link`` (``aifnav.view.scan.ir_rays``);
 - ``/robot/model`` (``foxglove.SceneUpdate``): the TurtleBot 4's body, a cylinder in
   ``base_link`` (``aifnav.view.body``), with the path (every ``path_every`` observations);
 - ``/robot/status`` (JSON, schema ``aifnav.RobotStatus``): lifted, battery and dock of every
@@ -79,7 +81,7 @@ from foxglove.messages import (
 from aifnav import presets, protocol
 from aifnav.sim.robot import unicycle_substeps
 from aifnav.view.body import robot_body
-from aifnav.view.scan import MonitorZones, laser_scan, monitor_zones
+from aifnav.view.scan import MonitorZones, ir_rays, laser_scan, monitor_zones
 
 log = logging.getLogger("aifnav.view")
 
@@ -97,6 +99,7 @@ TOPICS = {
     "efe": "/plan/efe",
     "scan": "/scan",
     "zones": "/monitor/zones",
+    "ir": "/ir",
     "model": "/robot/model",
     "imagined": "/plan/imagined/compressed",
     "status": "/robot/status",
@@ -272,6 +275,7 @@ class View:
             data=json.dumps(EFE_SCHEMA).encode()), message_encoding="json", context=ctx)
         self.scan = LaserScanChannel(TOPICS["scan"], context=ctx)
         self.zones = SceneUpdateChannel(TOPICS["zones"], context=ctx)
+        self.ir = SceneUpdateChannel(TOPICS["ir"], context=ctx)
         self.model = SceneUpdateChannel(TOPICS["model"], context=ctx)
         self.imagined = CompressedImageChannel(TOPICS["imagined"], context=ctx)
         self.status = foxglove.Channel(TOPICS["status"], schema=foxglove.Schema(
@@ -366,6 +370,9 @@ class View:
             if obs.scan is not None:
                 self.scan.log(laser_scan(obs.scan, t, ROBOT_FRAME), log_time=ns)
                 self.counts["scan"] += 1
+            if obs.proximity is not None:
+                self.ir.log(ir_rays(obs.proximity, t, ROBOT_FRAME), log_time=ns)
+                self.counts["ir"] += 1
             # a step with neither comes from a bridge with no LiDAR, hence no monitor: rings
             # there would claim a check that never ran ("stop: no scan" has a verdict, is drawn)
             if obs.scan is not None or obs.monitor:

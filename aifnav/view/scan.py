@@ -4,6 +4,9 @@
   angles are already in the base frame (the mount's yaw added) and its ranges start at the laser
   (``Scan.origin``), so the message's ``pose`` is that origin with no rotation: no laser frame
   (and no transform of it on ``/tf``) is needed.
+- :func:`ir_rays`: the Create 3's IR obstacle sensors (``protocol.Proximity``) as one line per
+  sensor in ``base_link``, at their height, from the sensor to its return (red, with the distance
+  read back) or faint to the end of its range where it reads nothing.
 - :func:`monitor_zones`: the stop and slow-down zones (``services/robot_bridge/monitor.py``) as
   rings round the footprint in ``base_link``, coloured by the step's verdict, with its text.
 
@@ -22,6 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 from foxglove.messages import (
     Color,
     KeyValuePair,
@@ -38,7 +42,7 @@ from foxglove.messages import (
     Vector3,
 )
 
-from aifnav import presets, protocol
+from aifnav import presets, protocol, proximity
 
 PASS, SLOW, STOP = "pass", "slow", "stop"  # the monitor's actions (its Verdict.action)
 # (r, g, b) of each verdict (the SDK's Color is write-only from Python)
@@ -87,6 +91,30 @@ def laser_scan(scan: protocol.Scan, stamp: Timestamp, frame_id: str) -> LaserSca
                      start_angle=float(scan.angle_min),
                      end_angle=float(scan.angle_min + (n - 1) * scan.angle_increment),
                      ranges=scan.ranges.astype(float).tolist())
+
+
+_IR_HIT = Color(r=0.95, g=0.15, b=0.1, a=1.0)
+_IR_CLEAR = Color(r=0.6, g=0.6, b=0.6, a=0.3)
+
+
+def ir_rays(ir: protocol.Proximity, stamp: Timestamp, frame_id: str) -> SceneUpdate:
+    """Each IR sensor's ray in ``frame_id`` (following the robot): to its return where it reads
+    something (the distance a white surface would be at, as the monitor reads it), else faint
+    to the end of its range; the readings as metadata."""
+    dist = proximity.distance(np.asarray(ir.values))
+    lines = []
+    for (_, x, y, yaw), d in zip(proximity.SENSORS, dist, strict=True):
+        hit = bool(np.isfinite(d))
+        r = float(d) if hit else proximity.RANGE
+        ends = [Point3(x=x, y=y, z=proximity.HEIGHT),
+                Point3(x=x + r * math.cos(yaw), y=y + r * math.sin(yaw), z=proximity.HEIGHT)]
+        lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=_origin_pose(),
+                                   thickness=0.012 if hit else 0.005, scale_invariant=False,
+                                   color=_IR_HIT if hit else _IR_CLEAR, points=ends))
+    meta = [KeyValuePair(key=name, value=str(v)) for name, v in zip(proximity.NAMES, ir.values,
+                                                                    strict=True)]
+    return SceneUpdate(entities=[SceneEntity(timestamp=stamp, frame_id=frame_id, id="ir",
+                                             frame_locked=True, lines=lines, metadata=meta)])
 
 
 def _ring(radius: float, color: Color, thickness: float) -> LinePrimitive:
