@@ -37,7 +37,9 @@ after its timed decisions, while the others wait.
   level's KL along an open-loop latent rollout, no frame decoded (``imagine.py``);
 - ``new, outcome, only extrinsic``: G without an epistemic term on the outcome model: the
   world model skips the rollout (``Engine(epistemic=None)``);
-- ``default``: the default method (``aifnav.method.DEFAULT_METHOD``) as the services run it.
+- ``default``: the default method (``aifnav.method.DEFAULT_METHOD``) as the services run it;
+- ``default, predict``: the same with the open-loop rollout's steps by ``model.predict`` one
+  module at a time (``Engine(lean=False)``), the code before ``open_loop.py``: the same numbers.
 
 Speed options for a GPU, each a flag so they are measured against the plain run
 (``benchmarks/gpu.sh`` runs them side by side): ``--tf32`` (TF32 matmuls and convolutions),
@@ -73,6 +75,7 @@ class Variant(NamedTuple):
     epistemic: str | None = "lower-kl"  # Engine(epistemic=...): the rollout's value, or none
     mode: str = "full"  # efe.combine's mode
     head: bool = False  # f's distance a learned head (FeatureConfig.distance "head")
+    lean: bool = True  # Engine(lean=...): the higher-kl rollout's steps by open_loop.OpenLoop
 
 
 def default_variant() -> Variant:
@@ -101,6 +104,9 @@ VARIANTS = {
     "new, outcome, only extrinsic": Variant(True, True, True, outcome=True, epistemic=None,
                                             mode="only-extrinsic"),
     "default": default_variant(),
+    # ... with the open-loop rollout's steps by model.predict (Engine(lean=False)), as before
+    # issue 24
+    "default, predict": default_variant()._replace(lean=False),
 }
 
 

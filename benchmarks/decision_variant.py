@@ -89,7 +89,7 @@ def setup(name: str, v, preset: str, device: torch.device) -> Setup:
         outcome = (OutcomeModel(OutcomeConfig(feature_dim=feature.cfg.out_dim)).to(device)
                    if v.outcome else None)
         engine = Engine(wm, feature, device, outcome=outcome, chain=v.chain, bf16=v.bf16,
-                        epistemic=v.epistemic)
+                        epistemic=v.epistemic, lean=v.lean)
     return Setup(name, v, wm, feature, policy, engine)
 
 

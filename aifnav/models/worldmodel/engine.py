@@ -87,13 +87,16 @@ class Engine:
     ``epistemic``: the rollout's epistemic value (``imagine.EPISTEMIC``, the method's
     ``efe.epistemic``); None: none is computed, for a method whose G has no epistemic term and
     whose extrinsic and bump terms the outcome model answers (the rollout is then skipped, its
-    epistemic values returned as zeros, unless a call asks for imagined frames).
+    epistemic values returned as zeros, unless a call asks for imagined frames). ``lean``
+    (default): the ``higher-kl`` rollout's latent steps by ``open_loop.OpenLoop`` (the same
+    numbers, less work around them); False: ``model.predict`` step by step.
     """
 
     def __init__(self, model: torch.nn.Module, feature: torch.nn.Module,
                  device: torch.device, channels_last: bool = True,
                  outcome: torch.nn.Module | None = None, chain: bool = True,
-                 bf16: bool = False, epistemic: str | None = "lower-kl") -> None:
+                 bf16: bool = False, epistemic: str | None = "lower-kl",
+                 lean: bool = True) -> None:
         fmt = torch.channels_last if channels_last else torch.contiguous_format
         self.model = model.to(device, memory_format=fmt).eval()
         self.feature_net = feature.to(device, memory_format=fmt).eval()
@@ -115,6 +118,7 @@ class Engine:
         if epistemic is not None and epistemic not in EPISTEMIC:
             raise ValueError(f"epistemic must be one of {EPISTEMIC} or None, got {epistemic!r}")
         self.epistemic = epistemic
+        self.lean = lean
 
     @classmethod
     def load(cls, checkpoint: str | Path, feature: str | Path, device: str = "auto",
@@ -220,7 +224,8 @@ class Engine:
             results = efe_terms_batch(self.model, self.feature_net, list(jobs),
                                       with_bump=not outcome, with_extrinsic=not outcome,
                                       chain=self.chain, keep=keep,
-                                      epistemic=self.epistemic or "lower-kl")
+                                      epistemic=self.epistemic or "lower-kl",
+                                      lean=self.lean)
         out = []
         for call, terms, (p, steps, pending) in zip(calls, results, spans, strict=True):
             got = tuple(None if x is None else

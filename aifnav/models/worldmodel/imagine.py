@@ -44,9 +44,11 @@ from typing import NamedTuple
 
 import torch
 
+from aifnav.models.worldmodel.action_input import action_input
 from aifnav.models.worldmodel.belief import Belief, kl_categorical, sample_st
 from aifnav.models.worldmodel.bump import bump_surprise
 from aifnav.models.worldmodel.chain import ChainFn, plain_chain
+from aifnav.models.worldmodel.open_loop import OpenLoop
 
 # the epistemic values a rollout computes (method.EfeSection.epistemic)
 EPISTEMIC = ("lower-kl", "higher-kl")
@@ -144,8 +146,8 @@ def _rows(u: torch.Tensor, n: int, m: int, k: int) -> torch.Tensor:
 @torch.no_grad()
 def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
                     with_extrinsic: bool = True, chain: ChainFn | None = None,
-                    keep: list[list[int]] | None = None, epistemic: str = "lower-kl"
-                    ) -> list[tuple[torch.Tensor, ...]]:
+                    keep: list[list[int]] | None = None, epistemic: str = "lower-kl",
+                    lean: bool = True) -> list[tuple[torch.Tensor, ...]]:
     """The EFE terms of several requests (several robots) in one batched rollout.
 
     Every job keeps its own belief, goal, M × N and noise, so each result equals
@@ -161,7 +163,9 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
     each result then has a fourth element, (n, len(keep[i]), 3, H, W) in [0, 1]. The frames
     are decoded again for those rows by ``model.decode`` (a view's frames, not a term: equal to
     the chain's ô up to float rounding, and only n rows at len(keep) steps). ``epistemic``: one
-    of :data:`EPISTEMIC` (the module docstring).
+    of :data:`EPISTEMIC` (the module docstring). ``lean`` (default): the open-loop
+    (``higher-kl``) rollout's latent steps by :class:`open_loop.OpenLoop` (the same sums, less
+    work around them); False: ``model.predict`` step by step, the reference.
     """
     check_epistemic(model, epistemic)
     if not jobs:
@@ -213,19 +217,34 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
             raise ValueError(f"keep[{i}]: steps {bad} outside the rollout's "
                              f"{jobs[i].candidates.shape[1]}")
         kept[i] = [None] * len(keep[i])
+    fast = OpenLoop(model) if lean and not closed else None
+    if fast is not None:  # what its steps read, one view a step; what kl_h reads after them
+        d_hs = torch.zeros(steps, batch, b.d_h.shape[1], dtype=dtype, device=device)
+        post_hs = torch.full((steps, batch, *model.cfg.s_h), 1.0 / model.cfg.s_h[1],
+                             dtype=dtype, device=device)  # finite past a job's end (unread)
+        per_step = list(zip(action_input(acts.transpose(0, 1), model.cfg.action_norm)
+                            .contiguous(), u_h.unsqueeze(-1), u_prior.unsqueeze(-1), d_hs,
+                            post_hs, strict=True))
     for t in range(steps):
         r = active[t]
         if r < b.batch:
             b = b.index(slice(0, r))
-        pred, prior_l, extra = model.predict(b, acts[:r, t], noise_h=u_h[t, :r],   # (1)–(4)
-                                             extras=needs)
-        imagined = pred._replace(s_l=sample_st(prior_l, u_prior[t, :r]))
+        if fast is not None:                                                     # (1)–(4)
+            a, u1, u2, d_h, post_h = (x if r == batch else x[:r] for x in per_step[t])
+            imagined, q_h = fast.step(b, a, u1, u2)
+            d_h.copy_(imagined.d_h)
+            post_h.copy_(q_h)
+        else:
+            pred, prior_l, extra = model.predict(b, acts[:r, t], noise_h=u_h[t, :r],  # (1)–(4)
+                                                 extras=needs)
+            imagined = pred._replace(s_l=sample_st(prior_l, u_prior[t, :r]))
         if closed:
             embed, f_hat = chain(imagined, decoded_f)                            # (5)
             post_l = model.posterior(pred, embed)                                # (6)
             per_row[0, :r, t] = kl_categorical(post_l, prior_l)
         else:
-            per_row[0, :r, t] = kl_categorical(extra["post_h"], extra["prior_h"])
+            if fast is None:
+                per_row[0, :r, t] = kl_categorical(extra["post_h"], extra["prior_h"])
             f_hat = chain(imagined, True)[1] if decoded_f else None
         if with_extrinsic:
             if from_head:
@@ -243,6 +262,8 @@ def efe_terms_batch(model, feature, jobs: list[EfeJob], with_bump: bool = True,
                     if s == t:
                         kept[i][slot] = frame
         b = pred._replace(s_l=sample_st(post_l, u_post[t, :r])) if closed else imagined
+    if fast is not None:
+        per_row[0] = fast.kl_h(d_hs, post_hs).T
     out: list = [None] * len(jobs)
     for k, i in enumerate(order):
         job = jobs[i]
