@@ -39,6 +39,8 @@ SENSORS: tuple[tuple[str, float, float, float], ...] = (
     ("ir_intensity_right", 0.0805, -0.1554, -1.092),
 )
 NAMES = tuple(s[0] for s in SENSORS)
+GEOMETRY = np.asarray([s[1:] for s in SENSORS], np.float64)  # (7, 3): x, y, yaw of each
+GEOMETRY.setflags(write=False)
 HEIGHT = 0.052  # m over the floor, every sensor
 PEAK = 3500.0  # A: a white surface at the window
 DECAY = 26.831568  # B, 1/m
@@ -70,9 +72,8 @@ def points(values: np.ndarray) -> np.ndarray:
     """(K, 2) the readings' returns in the base frame (x forward, y left), m: each sensor that
     reads something, at its distance along its heading."""
     d = distance(values)
-    geo = np.asarray([s[1:] for s in SENSORS], np.float64)
     if d.shape != (len(SENSORS),):
         raise ValueError(f"values must hold {len(SENSORS)} readings, got shape {d.shape}")
     hit = np.isfinite(d)
-    g, r = geo[hit], d[hit]
+    g, r = GEOMETRY[hit], d[hit]
     return np.stack([g[:, 0] + r * np.cos(g[:, 2]), g[:, 1] + r * np.sin(g[:, 2])], axis=1)

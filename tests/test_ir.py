@@ -62,15 +62,13 @@ def test_the_readings_noise_is_its_own_stream(room):
     pose = _at_a_chair_spoke(room, 0.05)
     room.reset(pose)
     room.seed_lidar(7)
-    odom, scan, first = room.rng.random(), room.scan().ranges.copy(), room.ir()
+    scan, first = room.scan().ranges.copy(), room.ir()
     room.seed_lidar(7)
-    room.rng = np.random.default_rng(0)
-    room.rng.random()
+    room.rng.random()  # an odometry draw between
     assert room.ir() == first  # the same seed, the same readings, whatever else was drawn
     room.seed_lidar(7)
     room.ir()
     assert np.array_equal(room.scan().ranges, scan)  # reading IR first shifts no scan
-    assert odom is not None
 
 
 def test_a_reading_and_its_distance_are_inverses():

@@ -37,7 +37,7 @@ class IrSensors:
         if self.body < 0:
             raise ValueError(f"model has no body named {robot_body!r}")
         self.rng = rng if rng is not None else np.random.default_rng(0)
-        geo = np.asarray([s[1:] for s in proximity.SENSORS], np.float64)
+        geo = proximity.GEOMETRY
         spread = np.linspace(-HALF_CONE, HALF_CONE, RAYS)
         self._origin = np.repeat(geo[:, :2], RAYS, axis=0)  # (7·RAYS, 2) base frame
         self._heading = (geo[:, 2:3] + spread[None]).reshape(-1)  # (7·RAYS,)
