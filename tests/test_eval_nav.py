@@ -26,6 +26,20 @@ def test_trial_sets_follow_the_paper():
     assert [s.start for s in trial_specs("random", 4, seed=3)] == [s.start for s in rnd]
 
 
+def test_with_no_flags_each_setting_runs_the_papers_36_and_the_lidar_arm_its_monitor():
+    parser = argparse.ArgumentParser()
+    nav.add_args(parser)
+    args = parser.parse_args(["--setting", "random"])
+    for setting, n in (("main", 36), ("main-b", 36), ("random", 36), ("unseen", 16)):
+        assert len(trial_specs(setting, nav.trials_of(setting, args.trials))) == n, setting
+    assert nav.trials_of("random", 4) == 4 and nav.trials_of("main", 1) == 1
+    assert args.monitor is None  # decided by the method
+    assert nav.monitor_of(resolve("outcome-range-turns-driven")) is True  # reads the LiDAR
+    assert nav.monitor_of(resolve()) is False  # the camera-only default
+    assert nav.monitor_of(resolve("outcome-range-turns-driven"), False) is False  # --no-monitor
+    assert nav.monitor_of(resolve(), True) is True
+
+
 def test_a_rerun_skips_finished_trials_and_tables_use_all_rows(tmp_path):
     specs = trial_specs("main", 2)
     jsonl = tmp_path / "trials.jsonl"

@@ -107,6 +107,28 @@ def max_steps_of(setting: str, max_steps: int | None = None) -> int:
     return max_steps if max_steps is not None else SETTING_MAX_STEPS.get(setting, MAX_STEPS)
 
 
+# trials a case when --trials is not given: the paper's 36 trials of a setting, i.e. 2 a case of
+# the 18 (main, its kin) and the 8 of unseen (16), and random's 36 cases of one trial each
+SETTING_TRIALS = {"random": 36}
+DEFAULT_TRIALS = 2
+
+
+def trials_of(setting: str, trials: int | None = None) -> int:
+    """Trials a case of ``setting``: ``trials`` (--trials) when given, else the setting's own
+    (SETTING_TRIALS), else DEFAULT_TRIALS."""
+    if trials is not None and trials < 1:
+        raise ValueError(f"trials must be ≥ 1, got {trials}")
+    return trials if trials is not None else SETTING_TRIALS.get(setting, DEFAULT_TRIALS)
+
+
+def monitor_of(cfg: MethodConfig, monitor: bool | None = None) -> bool:
+    """Whether the launched bridge runs its collision monitor: ``monitor`` (--monitor /
+    --no-monitor) when given, else on for a method that reads the LiDAR (its range modality), as
+    a TurtleBot 4 runs it, and off for a camera-only one (services/robot_bridge/service.py says
+    why the twin's default is off)."""
+    return bool(cfg.range.enabled) if monitor is None else bool(monitor)
+
+
 def trial_seed(seed: int, case_id: str, trial: int) -> int:
     """The seed of trial ``trial`` of case ``case_id`` under ``--seed``: a function of the three
     alone (not of the order trials run in, nor of which ran before), so a resumed or retried
@@ -304,7 +326,9 @@ def _interrupt(*_) -> None:
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--setting", choices=SETTINGS, default="main")
-    parser.add_argument("--trials", type=int, default=2, help="trials per case")
+    parser.add_argument("--trials", type=int, default=None,
+                        help=f"trials per case (default: the setting's own, {SETTING_TRIALS}, "
+                             f"else {DEFAULT_TRIALS}: the paper's 36 a setting)")
     parser.add_argument("--max-steps", type=int, default=None,
                         help=f"a trial's step limit (default: the setting's own, "
                              f"{SETTING_MAX_STEPS}, else {MAX_STEPS}); written in every row")
@@ -318,10 +342,11 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--contact", default=DEFAULT_CONTACT, choices=CONTACT_MODELS,
                         help="--launch: the sim's contact model (aifnav.sim.room; reflex: the "
                              "Create 3's bump reflex and backup limit); written in every row")
-    parser.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=False,
-                        help="--launch: the bridge's collision monitor on, as on a real robot "
-                             "(off in the sim by default, services/robot_bridge/service.py says "
-                             "why); its trials go to METHOD-SETTING-monitor")
+    parser.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=None,
+                        help="--launch: the bridge's collision monitor, as on a real robot "
+                             "(default: on for a method with the range modality, off for a "
+                             "camera-only one, services/robot_bridge/service.py says why); its "
+                             "trials go to METHOD-SETTING-monitor")
     parser.add_argument("--ir", action=argparse.BooleanOptionalAction, default=True,
                         help="--launch: the sim's Create 3 IR obstacle readings (for the "
                              "monitor and the range term); --no-ir runs the twin as before them "
@@ -393,6 +418,7 @@ def method_of_folder(out: Path, cfg: MethodConfig) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = method_from_args(args)
+    args.monitor = monitor_of(cfg, args.monitor)  # services() launches the bridge with it
     kidnap = "" if args.kidnap is None else f"-kidnap{args.kidnap}"
     out = Path(args.out) / f"{cfg.name}-{args.setting}{kidnap}{MONITOR if args.monitor else ''}"
     (out / "plots").mkdir(parents=True, exist_ok=True)
@@ -418,7 +444,8 @@ def run(args: argparse.Namespace) -> int:
     if limits and limits != {max_steps}:
         raise SystemExit(f"{out} holds trials with a step limit of {sorted(limits)}, not "
                          f"--max-steps {max_steps}: use that limit or another --out")
-    specs = trial_specs(args.setting, args.trials, args.seed, cfg.policy.kind, args.kidnap)
+    specs = trial_specs(args.setting, trials_of(args.setting, args.trials), args.seed,
+                        cfg.policy.kind, args.kidnap)
     todo = [s for s in specs if (s.case_id, s.trial) not in done]
     if args.cases is not None:
         wanted = {c.strip() for c in args.cases.split(",") if c.strip()}
